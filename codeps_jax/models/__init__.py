@@ -1,0 +1,1 @@
+"""Networks of CoDEPS: ResNet encoders, the depth, semantic, instance and pose heads, their composition."""
