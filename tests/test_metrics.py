@@ -1,0 +1,272 @@
+"""Tests for codeps_jax.metrics: depth errors, confusion matrix / IoU and panoptic quality."""
+
+import itertools
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from codeps_jax import metrics
+
+THINGS = (2, 3)
+NUM_CLASSES = 5
+
+
+# --------------------------------------------------------------------------------------------------
+# Depth
+# --------------------------------------------------------------------------------------------------
+
+
+def _numpy_depth_errors(pred, gt, min_depth, max_depth, median_scaling):
+    """Monodepth2's evaluate_depth.py with boolean indexing."""
+    mask = (gt >= min_depth) & (gt <= max_depth)
+    pred, gt = pred[mask].astype(np.float64), gt[mask].astype(np.float64)
+    if median_scaling:
+        pred = pred * np.median(gt) / np.median(pred)
+    pred = np.clip(pred, min_depth, max_depth)
+    thresh = np.maximum(gt / pred, pred / gt)
+    return {
+        "abs_rel": np.mean(np.abs(gt - pred) / gt),
+        "sq_rel": np.mean((gt - pred) ** 2 / gt),
+        "rmse": np.sqrt(np.mean((gt - pred) ** 2)),
+        "rmse_log": np.sqrt(np.mean((np.log(gt) - np.log(pred)) ** 2)),
+        "a1": np.mean(thresh < 1.25),
+        "a2": np.mean(thresh < 1.25**2),
+        "a3": np.mean(thresh < 1.25**3),
+    }
+
+
+@pytest.mark.parametrize("median_scaling", [True, False])
+@pytest.mark.parametrize("size, num_valid", [((6, 7), 31), ((5, 8), 28)])  # odd and even counts
+def test_depth_errors_match_numpy(median_scaling, size, num_valid):
+    rng = np.random.default_rng(size[0] + median_scaling)
+    gt = rng.uniform(0.5, 79, size).astype(np.float32)
+    invalid = rng.permutation(gt.size)[: gt.size - num_valid]
+    gt.reshape(-1)[invalid[::2]] = 0.0
+    gt.reshape(-1)[invalid[1::2]] = 85.0  # above max_depth
+    pred = (gt * rng.uniform(0.3, 2.0, size) + 0.01).astype(np.float32)
+    pred[0, 0] = 200.0  # gets clamped
+    assert np.sum((gt >= 0.1) & (gt <= 80)) == num_valid
+    expected = _numpy_depth_errors(pred, gt, 0.1, 80.0, median_scaling)
+    got = metrics.depth_errors(jnp.asarray(pred), jnp.asarray(gt), median_scaling=median_scaling)
+    assert set(got) == set(metrics.DEPTH_METRICS)
+    for name in metrics.DEPTH_METRICS:
+        np.testing.assert_allclose(float(got[name]), expected[name], rtol=1e-5, err_msg=name)
+    with jax.disable_jit():
+        eager = metrics.depth_errors(
+            jnp.asarray(pred), jnp.asarray(gt), median_scaling=median_scaling
+        )
+    jitted = jax.jit(lambda p, g: metrics.depth_errors(p, g, median_scaling=median_scaling))
+    jitted = jitted(pred, gt)
+    for name in metrics.DEPTH_METRICS:
+        np.testing.assert_allclose(float(eager[name]), float(got[name]), rtol=1e-6)
+        np.testing.assert_allclose(float(jitted[name]), float(got[name]), rtol=1e-6)
+
+
+def test_median_scaling_removes_a_global_scale():
+    gt = np.random.default_rng(0).uniform(1, 70, (8, 9)).astype(np.float32)
+    got = metrics.depth_errors(jnp.asarray(gt * 0.37), jnp.asarray(gt))
+    assert float(got["abs_rel"]) == pytest.approx(0.0, abs=1e-6)
+    assert float(got["rmse"]) == pytest.approx(0.0, abs=1e-4)
+    assert float(got["a1"]) == 1.0
+    unscaled = metrics.depth_errors(jnp.asarray(gt * 0.37), jnp.asarray(gt), median_scaling=False)
+    assert float(unscaled["abs_rel"]) == pytest.approx(0.63, rel=1e-3)
+
+
+def test_depth_accumulator_means_over_images_and_round_trips():
+    rng = np.random.default_rng(1)
+    gts = rng.uniform(1, 60, (3, 6, 6)).astype(np.float32)
+    preds = gts * rng.uniform(0.5, 1.5, (3, 6, 6)).astype(np.float32)
+    gts[2] = 0.0  # no valid pixel: skipped
+    batched = jax.vmap(metrics.depth_errors)(jnp.asarray(preds), jnp.asarray(gts))
+    acc = metrics.DepthAccumulator()
+    acc.update(batched)
+    per_image = [_numpy_depth_errors(p, g, 0.1, 80.0, True) for p, g in zip(preds[:2], gts[:2])]
+    result = acc.result()
+    assert result["count"] == 2 and acc.skipped == 1
+    for name in metrics.DEPTH_METRICS:
+        np.testing.assert_allclose(result[name], np.mean([e[name] for e in per_image]), rtol=1e-5)
+    restored = metrics.DepthAccumulator()
+    restored.load_state_dict(json.loads(json.dumps(acc.state_dict())))
+    assert restored.result() == result
+    one = metrics.DepthAccumulator()
+    one.update({k: v[0] for k, v in batched.items()})
+    assert one.result()["count"] == 1
+    with pytest.raises(ValueError, match="lack"):
+        one.update({"abs_rel": 0.1})
+
+
+def test_depth_errors_rejects_bad_shapes():
+    with pytest.raises(ValueError, match="pred"):
+        metrics.depth_errors(jnp.zeros((1, 4, 4)), jnp.zeros((1, 4, 4)))
+    with pytest.raises(ValueError, match="gt shape"):
+        metrics.depth_errors(jnp.zeros((4, 4)), jnp.zeros((4, 5)))
+
+
+# --------------------------------------------------------------------------------------------------
+# Semantic
+# --------------------------------------------------------------------------------------------------
+
+
+def test_confusion_matrix_matches_numpy_and_ignores_void():
+    rng = np.random.default_rng(2)
+    gt = rng.integers(0, 4, (2, 7, 9))
+    gt[rng.random(gt.shape) < 0.2] = 255
+    pred = rng.integers(0, 4, (2, 7, 9))
+    expected = np.zeros((4, 4), np.int64)
+    keep = gt != 255
+    np.add.at(expected, (gt[keep], pred[keep]), 1)
+    got = metrics.confusion_matrix(jnp.asarray(pred), jnp.asarray(gt), 4)
+    assert got.shape == (4, 4)
+    np.testing.assert_array_equal(got, expected)
+    with jax.disable_jit():
+        eager = metrics.confusion_matrix(jnp.asarray(pred), jnp.asarray(gt), 4)
+    np.testing.assert_array_equal(eager, expected)
+    with pytest.raises(ValueError, match="shape"):
+        metrics.confusion_matrix(jnp.asarray(pred), jnp.asarray(gt[0]), 4)
+
+
+def test_semantic_accumulator_known_answers():
+    gt = np.array([[0, 0, 1, 1], [2, 2, 255, 255]])
+    acc = metrics.SemanticAccumulator(4)
+    acc.update(gt.clip(0, 3), gt)
+    result = acc.result()
+    assert result["miou"] == 1.0
+    assert result["iou"][:3] == [1.0, 1.0, 1.0] and np.isnan(result["iou"][3])  # 3 absent from GT
+    acc.reset()
+    pred = np.array([[0, 1, 1, 1], [3, 2, 0, 0]])
+    acc.update(pred, gt)
+    iou = acc.result()["iou"]
+    np.testing.assert_allclose(iou[:3], [1 / 2, 2 / 3, 1 / 2])
+    assert np.isnan(iou[3])  # predicted but absent from the GT: excluded
+    assert acc.result()["miou"] == pytest.approx((1 / 2 + 2 / 3 + 1 / 2) / 3)
+    excluded = metrics.SemanticAccumulator(4, exclude=(1,))
+    excluded.load_state_dict(json.loads(json.dumps(acc.state_dict())))
+    assert excluded.result()["miou"] == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="classes"):
+        metrics.SemanticAccumulator(3).load_state_dict(acc.state_dict())
+
+
+# --------------------------------------------------------------------------------------------------
+# Panoptic quality
+# --------------------------------------------------------------------------------------------------
+
+
+def _brute_force_pq(frames, num_classes, things):
+    """Independent PQ: loops over segment pairs with boolean masks."""
+    void = 255000
+    tp, fp, fn, iou_sum = (np.zeros(num_classes) for _ in range(4))
+    for pred, gt in frames:
+        gt_segs = [s for s in np.unique(gt) if s != void]
+        pred_segs = [s for s in np.unique(pred) if s != void]
+        matched_gt, matched_pred = set(), set()
+        for g, p in itertools.product(gt_segs, pred_segs):
+            if g // 1000 != p // 1000:
+                continue
+            gm, pm = gt == g, pred == p
+            inter = np.sum(gm & pm)
+            union = np.sum(gm | pm) - np.sum(pm & (gt == void))
+            if inter / union > 0.5:
+                tp[g // 1000] += 1
+                iou_sum[g // 1000] += inter / union
+                matched_gt.add(g)
+                matched_pred.add(p)
+        for g in gt_segs:
+            if g not in matched_gt:
+                fn[g // 1000] += 1
+        for p in pred_segs:
+            pm = pred == p
+            if p not in matched_pred and np.sum(pm & (gt == void)) <= 0.5 * np.sum(pm):
+                fp[p // 1000] += 1
+
+    def average(classes):
+        rows = []
+        for c in classes:
+            if tp[c] + fp[c] + fn[c] == 0:
+                continue
+            d = tp[c] + fp[c] / 2 + fn[c] / 2
+            rows.append((iou_sum[c] / d, iou_sum[c] / tp[c] if tp[c] else 0.0, tp[c] / d))
+        return 100 * np.mean(rows, axis=0) if rows else np.full(3, np.nan)
+
+    out = {}
+    stuff = [c for c in range(num_classes) if c not in things]
+    for suffix, classes in (("", range(num_classes)), ("_th", things), ("_st", stuff)):
+        out.update(zip(("pq" + suffix, "sq" + suffix, "rq" + suffix), average(classes)))
+    return out
+
+
+def _random_panoptic(rng, shape):
+    semantic = rng.integers(0, NUM_CLASSES, shape)
+    ids = rng.integers(1, 4, shape)
+    pan = semantic * 1000 + np.where(np.isin(semantic, THINGS), ids, 0)
+    return np.where(rng.random(shape) < 0.1, 255000, pan)
+
+
+def test_panoptic_accumulator_matches_brute_force():
+    rng = np.random.default_rng(4)
+    frames = []
+    for _ in range(6):
+        # Blocky maps so that segments are large enough to match.
+        gt = np.kron(_random_panoptic(rng, (3, 4)), np.ones((3, 3), np.int64))
+        pred = gt.copy()
+        flip = rng.random(gt.shape) < 0.25
+        pred[flip] = _random_panoptic(rng, gt.shape)[flip]
+        frames.append((pred, gt))
+    acc = metrics.PanopticAccumulator(NUM_CLASSES, THINGS)
+    for pred, gt in frames[:3]:
+        acc.update(pred, gt)
+    acc.update(np.stack([p for p, _ in frames[3:]]), np.stack([g for _, g in frames[3:]]))
+    expected = _brute_force_pq(frames, NUM_CLASSES, THINGS)
+    result = acc.result()
+    assert 0 < result["pq"] < 100 and result["rq"] < 100
+    for key, value in expected.items():
+        np.testing.assert_allclose(result[key], value, rtol=1e-9, err_msg=key)
+    restored = metrics.PanopticAccumulator(NUM_CLASSES, THINGS)
+    restored.load_state_dict(json.loads(json.dumps(acc.state_dict())))
+    assert restored.result() == result  # no NaN here: every class appears
+
+
+def test_panoptic_known_answers():
+    gt = np.zeros((4, 10), np.int64)  # stuff 0 everywhere
+    gt[:, :5] = 3001  # a 20 px car
+    gt[:, 8:] = 255000  # void
+    acc = metrics.PanopticAccumulator(NUM_CLASSES, THINGS)
+    acc.update(gt, gt)
+    result = acc.result()
+    assert result["pq"] == result["sq"] == result["rq"] == 100.0
+    assert result["pq_th"] == 100.0 and result["pq_st"] == 100.0
+
+    pred = gt.copy()
+    pred[:, 8:] = 1000  # stuff 1 entirely on void: no FP
+    pred[0, :5] = 0  # car IoU 15/20
+    acc.reset()
+    acc.update(pred, gt)
+    result = acc.result()
+    assert result["pq_th"] == pytest.approx(75.0) and result["rq_th"] == 100.0
+    assert result["pq_per_class"][1] != result["pq_per_class"][1]  # class 1 never appeared: NaN
+    assert result["pq_st"] == pytest.approx(100 * 12 / 17)  # stuff 0: 12 px of GT, 17 predicted
+
+    pred[:3, :5] = 2001  # car IoU 5/20: an FN and an FP; the person an FP; stuff 0 back to IoU 1
+    acc.reset()
+    acc.update(pred, gt)
+    stats = metrics.panoptic_matching(pred, gt, NUM_CLASSES)
+    np.testing.assert_array_equal(stats["tp"], [1, 0, 0, 0, 0])
+    np.testing.assert_array_equal(stats["fp"], [0, 0, 1, 1, 0])
+    np.testing.assert_array_equal(stats["fn"], [0, 0, 0, 1, 0])
+    result = acc.result()
+    assert result["pq"] == pytest.approx(100 / 3)
+    assert result["pq_th"] == 0.0 and result["pq_st"] == 100.0
+    with pytest.raises(ValueError, match="classes outside"):
+        acc.update(np.full((2, 2), 7000), np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="matching"):
+        acc.update(np.zeros((2, 2)), np.zeros((2, 3)))
+
+
+def test_panoptic_exclude_and_empty():
+    acc = metrics.PanopticAccumulator(NUM_CLASSES, THINGS, exclude=(0,))
+    acc.update(np.zeros((3, 3)), np.zeros((3, 3)))
+    result = acc.result()
+    assert np.isnan(result["pq"]) and np.isnan(result["pq_th"])
+    assert result["pq_per_class"][0] == 100.0
