@@ -1,0 +1,222 @@
+"""Round trips render -> write (Cityscapes, KITTI-360, SemKITTI-DVPS) -> load, label tables, errors."""
+
+import json
+import os
+
+import cv2
+import numpy as np
+import pytest
+
+from codeps_jax.classes import CLASS_NAMES, SKY
+from codeps_jax.data import labels, loaders, synthetic, writers
+from codeps_jax.data.datasets import open_dataset
+from codeps_jax.errors import BadFrameError, UserError
+
+
+@pytest.fixture(scope="module")
+def seq():
+    return synthetic.render_sequence("source", 5, (32, 64), seed=5)
+
+
+@pytest.fixture(scope="module")
+def dusk():
+    return synthetic.render_sequence("dusk", 5, (32, 96), seed=2)
+
+
+# --- label tables ------------------------------------------------------------------------------
+
+def test_cityscapes_table_matches_cityscapesscripts():
+    cs = pytest.importorskip("cityscapesscripts.helpers.labels")
+    for label in cs.labels:
+        if label.id < 0:
+            continue
+        assert labels.CITYSCAPES_LABEL_NAMES[label.id] == label.name
+        ours = labels.map_cityscapes(np.array([label.id]))[0]
+        expected = {"wall": "building", "motorcycle": "two_wheeler", "bicycle": "two_wheeler",
+                    "traffic sign": "traffic_sign"}.get(label.name, label.name)
+        if expected in CLASS_NAMES:
+            assert CLASS_NAMES[ours] == expected, label.name
+        else:
+            assert ours == 255, label.name
+
+
+def test_semkitti_table_and_inverses():
+    m = labels.map_semkitti(np.arange(19))
+    assert m[8] == m[9] == CLASS_NAMES.index("road")
+    assert m[15] == m[14] == CLASS_NAMES.index("vegetation")
+    assert m[6] == m[7] == CLASS_NAMES.index("rider") and m[1] == m[2] == 13
+    assert m[4] == m[11] == 255 and labels.map_semkitti(np.array([255]))[0] == 255
+    ours = np.arange(14)
+    np.testing.assert_array_equal(labels.map_cityscapes(labels.to_cityscapes_ids(ours)), ours)
+    back = labels.map_semkitti(labels.to_semkitti_ids(ours))
+    np.testing.assert_array_equal(back[ours != SKY], ours[ours != SKY])
+    assert back[SKY] == 255
+
+
+def test_map_instances_keeps_k_and_separates_merged_classes():
+    sem = labels.map_cityscapes(np.array([[32, 33, 26, 7]]))
+    raw = np.array([[32001, 33001, 26005, 7]])
+    out = labels.map_instances(sem, raw, np.where(raw >= 1000, raw % 1000, -1))
+    assert out[0, 2] == 11005 and out[0, 3] == 0
+    assert out[0, 0] // 1000 == out[0, 1] // 1000 == 13 and out[0, 0] != out[0, 1]
+
+
+# --- round trips -------------------------------------------------------------------------------
+
+def test_cityscapes_round_trip(tmp_path, seq):
+    writers.write_cityscapes(seq, str(tmp_path), split="val")
+    ds = loaders.CityscapesDataset(str(tmp_path), "val")
+    assert len(ds) == 3
+    fx = float(seq["intrinsics"][0])
+    for i in range(3):
+        t = i + 1
+        item = ds[i]
+        np.testing.assert_array_equal(item.frames, seq["rgb"][t - 1:t + 2])
+        np.testing.assert_array_equal(item.semantic, seq["semantic"][t])
+        np.testing.assert_array_equal(item.instance, seq["instance"][t])
+        assert item.intrinsics == tuple(float(v) for v in seq["intrinsics"])
+        gt = seq["depth"][t]
+        valid = gt > 0
+        np.testing.assert_array_equal(item.depth > 0, valid)
+        # disparity quantisation: |1/z' - 1/z| <= 0.5 / 256 / (baseline fx)
+        err = np.abs(1 / item.depth[valid] - 1 / gt[valid])
+        assert err.max() <= 0.5 / 256 / (writers.CITYSCAPES_BASELINE * fx) * 1.001
+    counts = ds.class_pixel_counts()
+    np.testing.assert_array_equal(counts[0], np.bincount(seq["semantic"][1].ravel(),
+                                                         minlength=256)[:14])
+
+
+def test_cityscapes_resize_rescales_intrinsics(tmp_path, seq):
+    writers.write_cityscapes(seq, str(tmp_path))
+    item = loaders.CityscapesDataset(str(tmp_path), "train", hw=(16, 32))[0]
+    assert item.frames.shape == (3, 16, 32, 3) and item.semantic.shape == (16, 32)
+    fx, fy, cx, cy = seq["intrinsics"]
+    np.testing.assert_allclose(item.intrinsics, (fx / 2, fy / 2, cx / 2, cy / 2))
+    np.testing.assert_array_equal(item.semantic, seq["semantic"][1][1::2, 1::2])
+
+
+def test_kitti360_round_trip(tmp_path, seq):
+    drive = "2013_05_28_drive_0003_sync"
+    writers.write_kitti360(seq, str(tmp_path), drive=drive, first_frame=250,
+                           label_frames=[1, 3], lidar_stride=2)
+    ds = loaders.Kitti360Stream(str(tmp_path), drive)
+    assert len(ds) == 3 and ds.frame_numbers == [251, 252, 253]
+    assert [ds.is_labelled(i) for i in range(3)] == [True, False, True]
+    for i in range(3):
+        t = i + 1
+        item = ds[i]
+        np.testing.assert_array_equal(item.frames, seq["rgb"][t - 1:t + 2])
+        np.testing.assert_allclose(item.intrinsics, seq["intrinsics"], rtol=1e-9)
+        if t in (1, 3):
+            np.testing.assert_array_equal(item.semantic, seq["semantic"][t])
+            np.testing.assert_array_equal(item.instance, seq["instance"][t])
+        else:
+            assert item.semantic is None and item.instance is None
+        sub = np.zeros((32, 64), bool)
+        sub[::2, ::2] = True
+        gt = seq["depth"][t]
+        expect = sub & (gt > 0)
+        np.testing.assert_array_equal(item.depth > 0, expect)
+        np.testing.assert_allclose(item.depth[expect], gt[expect], rtol=1e-5)
+    listing = tmp_path / "data_2d_semantics" / "train" / "2013_05_28_drive_train_frames.txt"
+    assert len(listing.read_text().splitlines()) == 2
+    small = loaders.Kitti360Stream(str(tmp_path), drive, hw=(16, 32))[0]
+    assert small.depth.shape == (16, 32) and (small.depth > 0).any()
+    counts = ds.class_pixel_counts()
+    assert counts[1].sum() == 0 and counts[0].sum() == 32 * 64
+
+
+@pytest.mark.parametrize("layout", ["vip", "release"])
+def test_semkitti_dvps_round_trip(tmp_path, dusk, layout):
+    writers.write_semkitti_dvps(dusk, str(tmp_path), split="val", sequence=8, layout=layout)
+    ds = open_dataset("semkitti_dvps", root=str(tmp_path), split="val")
+    assert len(ds) == 3
+    for i in range(3):
+        t = i + 1
+        item = ds[i]
+        np.testing.assert_array_equal(item.frames, dusk["rgb"][t - 1:t + 2])
+        expected = np.where(dusk["semantic"][t] == SKY, 255, dusk["semantic"][t])
+        np.testing.assert_array_equal(item.semantic, expected)
+        np.testing.assert_array_equal(item.instance, dusk["instance"][t])
+        # the dusk camera has its principal point at the centre, which the ViP layout assumes
+        np.testing.assert_allclose(item.intrinsics, dusk["intrinsics"], rtol=1e-6)
+        gt = dusk["depth"][t]
+        assert np.abs(item.depth - gt).max() <= 0.5 / 256 + 1e-6
+
+
+# --- errors ------------------------------------------------------------------------------------
+
+def test_missing_roots_and_bad_calibration_raise_user_error(tmp_path, seq):
+    with pytest.raises(UserError, match="nowhere"):
+        loaders.CityscapesDataset(str(tmp_path / "nowhere"))
+    with pytest.raises(UserError, match="gtFine"):
+        loaders.CityscapesDataset(str(tmp_path))
+    writers.write_kitti360(seq, str(tmp_path / "k"), drive="d")
+    persp = tmp_path / "k" / "calibration" / "perspective.txt"
+    persp.write_text("P_rect_00: 1 2 3\n")
+    with pytest.raises(UserError, match="perspective.txt.*P_rect_00"):
+        loaders.Kitti360Stream(str(tmp_path / "k"), "d")
+    persp.write_text("S_rect_00: 64 32\n")
+    with pytest.raises(UserError, match="missing P_rect_00"):
+        loaders.Kitti360Stream(str(tmp_path / "k"), "d")
+    with pytest.raises(UserError, match="other_drive"):
+        loaders.Kitti360Stream(str(tmp_path / "k"), "other_drive")
+    with pytest.raises(UserError, match="neither video_sequence"):
+        loaders.SemKittiDvpsDataset(str(tmp_path))
+    with pytest.raises(UserError, match="unknown dataset kind 'imagenet'"):
+        open_dataset("imagenet")
+
+
+def test_per_frame_errors_name_the_file(tmp_path, seq):
+    root = str(tmp_path)
+    writers.write_cityscapes(seq, root)
+    seq_dir = os.path.join(root, "leftImg8bit_sequence", "train", "synthcity")
+    # missing neighbour
+    os.remove(os.path.join(seq_dir, "synthcity_000000_000000_leftImg8bit.png"))
+    ds = loaders.CityscapesDataset(root)
+    with pytest.raises(BadFrameError, match="synthcity_000000_000000_leftImg8bit.png.*missing"):
+        ds[0]
+    # truncated image
+    path = os.path.join(seq_dir, "synthcity_000000_000003_leftImg8bit.png")
+    data = open(path, "rb").read()
+    open(path, "wb").write(data[: len(data) // 2])
+    with pytest.raises(BadFrameError, match="000003_leftImg8bit.png.*truncated"):
+        ds[1]
+    # label map of the wrong size
+    lbl = os.path.join(root, "gtFine", "train", "synthcity", "synthcity_000000_000003_gtFine_labelIds.png")
+    cv2.imwrite(lbl, np.zeros((10, 10), np.uint8))
+    cv2.imwrite(path, seq["rgb"][3][..., ::-1])          # repair the truncated frame
+    with pytest.raises(BadFrameError, match="labelIds.png.*size"):
+        ds[2]
+    # malformed camera file
+    cam = os.path.join(root, "camera", "train", "synthcity", "synthcity_000000_000002_camera.json")
+    with open(cam, "w") as f:
+        json.dump({"intrinsic": {"fx": 1.0}}, f)
+    with pytest.raises(BadFrameError, match="camera.json.*malformed"):
+        ds[1]
+    # truncated velodyne scan
+    writers.write_kitti360(seq, os.path.join(root, "k"), drive="d")
+    scan = os.path.join(root, "k", "data_3d_raw", "d", "velodyne_points", "data", "0000000001.bin")
+    open(scan, "ab").write(b"\x00\x01")
+    with pytest.raises(BadFrameError, match="0000000001.bin.*multiple of 16"):
+        loaders.Kitti360Stream(os.path.join(root, "k"), "d")[0]
+    # missing neighbour in KITTI-360 (a gap in the frame numbers)
+    os.remove(os.path.join(root, "k", "data_2d_raw", "d", "image_00", "data_rect", "0000000002.png"))
+    with pytest.raises(BadFrameError, match="0000000002.png.*missing neighbour"):
+        loaders.Kitti360Stream(os.path.join(root, "k"), "d")[0]
+
+
+def test_class_pixel_counts_cached(tmp_path, seq):
+    writers.write_cityscapes(seq, str(tmp_path / "cs"))
+    cache = tmp_path / "cache"
+    ds = open_dataset("cityscapes", root=str(tmp_path / "cs"), cache_dir=str(cache))
+    counts = ds.class_pixel_counts()
+    files = list(cache.iterdir())
+    assert len(files) == 1 and files[0].suffix == ".npz"
+    # a fresh dataset reads the cache (prove it by corrupting the labels first)
+    for p in (tmp_path / "cs" / "gtFine" / "train" / "synthcity").glob("*labelIds.png"):
+        cv2.imwrite(str(p), np.zeros((32, 64), np.uint8))
+    again = open_dataset("cityscapes", root=str(tmp_path / "cs"), cache_dir=str(cache))
+    np.testing.assert_array_equal(again.class_pixel_counts(), counts)
+    fresh = open_dataset("cityscapes", root=str(tmp_path / "cs"))
+    assert fresh.class_pixel_counts()[:, 0].sum() == 0   # label id 0 -> void

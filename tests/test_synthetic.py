@@ -1,0 +1,168 @@
+"""Tests of the synthetic world: determinism, geometry (reprojection), domain gap, dataset API."""
+
+import numpy as np
+import pytest
+
+from codeps_jax.classes import NUM_CLASSES, SKY, THING_IDS
+from codeps_jax.data import synthetic
+from codeps_jax.data.sample import Sample
+from codeps_jax.errors import UserError
+
+
+@pytest.fixture(scope="module")
+def source_seq():
+    return synthetic.render_sequence("source", 12, (64, 128), seed=3)
+
+
+def test_shapes_dtypes_and_label_invariants(source_seq):
+    s = source_seq
+    assert s["rgb"].shape == (12, 64, 128, 3) and s["rgb"].dtype == np.uint8
+    assert s["depth"].dtype == np.float32 and s["semantic"].dtype == np.uint8
+    assert s["instance"].dtype == np.int32 and s["poses"].shape == (12, 4, 4)
+    np.testing.assert_allclose(s["intrinsics"], [1.1 * 128, 1.1 * 128, 63.5, 31.5])
+    sky = s["semantic"] == SKY
+    assert sky.any() and (s["depth"][sky] == 0).all() and (s["depth"][~sky] > 0).all()
+    assert s["semantic"].max() < NUM_CLASSES
+    things = np.isin(s["semantic"], THING_IDS)
+    assert (s["instance"][~things] == 0).all() and (s["instance"][things] > 0).all()
+    assert (s["instance"][things] // 1000 == s["semantic"][things]).all()
+    for r in s["poses"]:   # rigid camera-to-world
+        np.testing.assert_allclose(r[:3, :3] @ r[:3, :3].T, np.eye(3), atol=1e-5)
+
+
+def test_deterministic_by_seed(source_seq):
+    again = synthetic.render_sequence("source", 12, (64, 128), seed=3)
+    for k in ("rgb", "depth", "semantic", "instance", "poses"):
+        np.testing.assert_array_equal(again[k], source_seq[k])
+    other = synthetic.render_sequence("source", 12, (64, 128), seed=4)
+    assert not np.array_equal(other["rgb"], source_seq["rgb"])
+
+
+def _warp_error(seq, t, s):
+    """Mean |I_t - I_s<K T_{s<-t} D_t K^-1 p>| on static pixels visible in both frames."""
+    fx, fy, cx, cy = seq["intrinsics"].astype(np.float64)
+    depth = seq["depth"][t].astype(np.float64)
+    h, w = depth.shape
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    pts = np.stack([(u - cx) / fx * depth, (v - cy) / fy * depth, depth, np.ones_like(u)], -1)
+    t_s_from_t = np.linalg.inv(seq["poses"][s].astype(np.float64)) @ seq["poses"][t]
+    q = pts @ t_s_from_t.T
+    us, vs = fx * q[..., 0] / q[..., 2] + cx, fy * q[..., 1] / q[..., 2] + cy
+    ui, vi = np.floor(us).astype(int), np.floor(vs).astype(int)
+    inside = (depth > 0) & (q[..., 2] > 0.1) & (ui >= 0) & (vi >= 0) & (ui < w - 1) & (vi < h - 1)
+    ui, vi = np.clip(ui, 0, w - 2), np.clip(vi, 0, h - 2)
+    a, b = us - ui, vs - vi
+    img = seq["rgb"][s].astype(np.float64)
+
+    def bil(x):
+        return ((1 - a) * (1 - b))[..., None] * x[vi, ui] + (a * (1 - b))[..., None] * x[vi, ui + 1] \
+            + ((1 - a) * b)[..., None] * x[vi + 1, ui] + (a * b)[..., None] * x[vi + 1, ui + 1]
+
+    warped = bil(img)
+    # Unoccluded: the depth of frame s at the projection agrees with the transformed depth
+    # (all four bilinear taps, so that no tap straddles an occlusion edge).
+    ds = seq["depth"][s].astype(np.float64)
+    taps = np.stack([ds[vi, ui], ds[vi, ui + 1], ds[vi + 1, ui], ds[vi + 1, ui + 1]])
+    visible = (np.abs(taps - q[..., 2]) < 0.03 * q[..., 2] + 0.05).all(0)
+    static = ~seq["moving"][t]
+    mask = inside & visible & static
+    err = np.abs(warped - seq["rgb"][t].astype(np.float64)).mean(-1)
+    return err[mask], mask, np.abs(seq["rgb"][t].astype(float) - img).mean(-1)[mask]
+
+
+@pytest.mark.parametrize("domain", ["source", "target"])
+def test_reprojection_with_true_depth_and_pose_is_photometrically_consistent(domain):
+    seq = synthetic.render_sequence(domain, 4, (96, 192) if domain == "source" else (64, 240),
+                                    seed=1)
+    moved = [t for t in range(1, 4)
+             if np.linalg.norm(seq["poses"][t][:3, 3] - seq["poses"][t - 1][:3, 3]) > 0.3]
+    assert moved, "the camera should move"
+    t = moved[0]
+    err, mask, unwarped = _warp_error(seq, t, t - 1)
+    assert mask.mean() > 0.35
+    # Only resampling error is left (measured: median 0.4-1.5, mean 1.2-6.1 grey levels; the mean
+    # comes from bilinear interpolation of high-frequency texture), and it is below the error of
+    # a warp with a wrong depth.
+    assert np.median(err) < 2.0, np.median(err)
+    assert err.mean() < 8.0, err.mean()
+    assert (err < 4.0).mean() > 0.6
+    assert err.mean() < unwarped.mean()
+    wrong = dict(seq, depth=seq["depth"] * 1.5)
+    err_wrong, _, _ = _warp_error(wrong, t, t - 1)
+    assert np.median(err) < 0.8 * np.median(err_wrong), (np.median(err), np.median(err_wrong))
+
+
+def test_stops_have_exactly_zero_motion_and_identical_frames():
+    scene = synthetic._Scene("dusk", 300, (16, 48), 0, "train")
+    steps = np.linalg.norm(np.diff(scene.poses[:, :3, 3], axis=0), axis=1)
+    stopped = np.nonzero(steps == 0)[0]
+    assert len(stopped) >= 3 and steps.max() < 2.5 and steps.mean() > 0.4
+    assert (np.abs(np.diff(scene.poses[:, 2, 3])) <= 2.5).all()
+
+
+def _stats(domain, seed=0):
+    seq = synthetic.render_sequence(domain, 6, (48, 160), seed=seed)
+    freq = np.bincount(seq["semantic"].ravel(), minlength=NUM_CLASSES)[:NUM_CLASSES]
+    return seq["rgb"].reshape(-1, 3).mean(0), seq["rgb"].std(), freq / freq.sum()
+
+
+def test_domain_gap_is_real():
+    stats = {d: _stats(d) for d in synthetic.DOMAINS}
+    src_mean, src_std, src_freq = stats["source"]
+    tgt_mean, tgt_std, tgt_freq = stats["target"]
+    dusk_mean, _, dusk_freq = stats["dusk"]
+    # Colour: the target is warmer (R - B) and brighter than dusk; dusk is dark.
+    assert (tgt_mean[0] - tgt_mean[2]) - (src_mean[0] - src_mean[2]) > 5.0
+    assert dusk_mean.mean() < 0.6 * src_mean.mean()
+    # Classes: the source is a street canyon (buildings), the target green (vegetation+terrain).
+    veg = [synthetic._CLS["vegetation"], synthetic._CLS["terrain"]]
+    assert src_freq[synthetic._CLS["building"]] > 1.5 * tgt_freq[synthetic._CLS["building"]]
+    assert tgt_freq[veg].sum() > 3 * src_freq[veg].sum()
+    # Total variation distance between class distributions.
+    assert 0.5 * np.abs(src_freq - tgt_freq).sum() > 0.2
+    assert 0.5 * np.abs(src_freq - dusk_freq).sum() > 0.1
+
+
+def test_domain_cameras_differ():
+    ks = {d: synthetic.domain_intrinsics(d, synthetic.default_hw(d)) for d in synthetic.DOMAINS}
+    hw = {d: synthetic.default_hw(d) for d in synthetic.DOMAINS}
+    assert hw["source"][1] / hw["source"][0] == 2.0
+    assert 3.5 < hw["target"][1] / hw["target"][0] < 3.9
+    assert ks["source"][0] / hw["source"][1] == pytest.approx(1.1, rel=1e-6)
+    assert ks["target"][0] / hw["target"][1] == pytest.approx(0.39, rel=1e-6)
+
+
+def test_sequence_dataset_items_and_counts(tmp_path):
+    ds = synthetic.SyntheticSequence("target", 5, (32, 128), seed=2)
+    assert len(ds) == 3
+    item = ds[0]
+    assert isinstance(item, Sample) and item.frames.shape == (3, 32, 128, 3)
+    full = synthetic.render_sequence("target", 5, (32, 128), seed=2)
+    np.testing.assert_array_equal(item.frames, full["rgb"][0:3])
+    np.testing.assert_array_equal(ds[-1].semantic, full["semantic"][3])
+    np.testing.assert_array_equal(ds[1].depth, full["depth"][2])
+    with pytest.raises(IndexError):
+        ds[3]
+    counts = ds.class_pixel_counts()
+    assert counts.shape == (3, NUM_CLASSES) and counts.dtype == np.int64
+    assert (counts.sum(1) == 32 * 128).all()
+    cached = synthetic.SyntheticSequence("target", 5, (32, 128), seed=2, cache_dir=str(tmp_path))
+    np.testing.assert_array_equal(cached[1].frames, ds[1].frames)
+    np.testing.assert_array_equal(cached.class_pixel_counts(), counts)
+    assert any(p.suffix == ".npz" for p in tmp_path.iterdir())
+    again = synthetic.SyntheticSequence("target", 5, (32, 128), seed=2, cache_dir=str(tmp_path))
+    np.testing.assert_array_equal(again[2].instance, ds[2].instance)
+
+
+def test_bad_arguments_raise_user_error():
+    with pytest.raises(UserError, match="moon"):
+        synthetic.render_sequence("moon", 3)
+    with pytest.raises(UserError, match="at least 3"):
+        synthetic.SyntheticSequence("source", 2)
+    with pytest.raises(UserError, match="image size"):
+        synthetic.render_sequence("source", 3, (4, 4))
+
+
+def test_contact_sheet_shape(source_seq):
+    sheet = synthetic.contact_sheet(source_seq, (0, 5))
+    assert sheet.dtype == np.uint8 and sheet.shape == (2 * 64 + 2, 4 * 128 + 6, 3)
