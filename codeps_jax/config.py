@@ -1,0 +1,408 @@
+"""Typed, frozen configuration: YAML files under configs/ and dotted command-line overrides.
+
+Keys follow the release's names where they mean the same thing. Loading checks every key and type:
+an unknown key or a value of the wrong type is a `ConfigError` that names the dotted key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from codeps_jax.errors import ConfigError
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    encoder_depth: int = 101
+    pose_encoder_depth: int = 18
+    num_classes: int = 14
+    thing_mask: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """One dataset or stream. `kind` picks the loader; sizes are the feed size (H, W)."""
+
+    kind: str = "synthetic"
+    root: str | None = None
+    split: str = "train"
+    domain: str | None = None
+    sequence: str | None = None
+    num_frames: int | None = None
+    height: int | None = None
+    width: int | None = None
+    seed: int = 0
+    intrinsics: tuple[float, float, float, float] | None = None
+
+    @property
+    def hw(self) -> tuple[int, int] | None:
+        if self.height is None or self.width is None:
+            return None
+        return (self.height, self.width)
+
+
+@dataclasses.dataclass(frozen=True)
+class ColorJitterConfig:
+    brightness: float = 0.2
+    contrast: float = 0.2
+    saturation: float = 0.2
+    hue: float = 0.1
+
+
+@dataclasses.dataclass(frozen=True)
+class PhotometricConfig:
+    num_scales: int = 5
+    on_normalized: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class SemanticLossConfig:
+    top_k: float = 0.2
+    on_probabilities: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class InstanceLossConfig:
+    weighted: bool = True
+    small_instance_area: int = 4096
+    small_instance_weight: float = 3.0
+    sigma: float = 8.0
+
+
+@dataclasses.dataclass(frozen=True)
+class LossesConfig:
+    photometric: PhotometricConfig = PhotometricConfig()
+    semantic_loss: SemanticLossConfig = SemanticLossConfig()
+    instance_loss: InstanceLossConfig = InstanceLossConfig()
+
+
+@dataclasses.dataclass(frozen=True)
+class PretrainWeights:
+    depth_recon: float = 10.0
+    depth_smooth: float = 0.001
+    semantic: float = 1.0
+    center: float = 20.0
+    offset: float = 0.1
+    thing_mask: float = 0.5
+
+
+@dataclasses.dataclass(frozen=True)
+class PretrainConfig:
+    steps: int = 1000
+    batch_size: int = 6
+    lr: float = 1e-4
+    loss_weights: PretrainWeights = PretrainWeights()
+    color_jitter: ColorJitterConfig = ColorJitterConfig()
+    flip: bool = True
+    log_every: int = 50
+
+
+@dataclasses.dataclass(frozen=True)
+class AdaptWeights:
+    depth_recon: float = 10.0
+    depth_smooth: float = 0.001
+    semantic_source: float = 1.0
+    semantic_mix: float = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class BatchComposition:
+    online: int = 1
+    target_replay: int = 2
+    source_replay: int = 2
+    mixed: int = 2
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainableConfig:
+    """Which modules the adaptation updates (all others are frozen: no gradient, no moments)."""
+
+    encoder: bool = False
+    pose_encoder: bool = True
+    depth_head: bool = True
+    pose_head: bool = True
+    semantic_head: bool = True
+    instance_head: bool = False
+
+    def as_dict(self) -> dict[str, bool]:
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class EmaConfig:
+    alpha: float = 0.99
+    modules: tuple[str, ...] = ("semantic_head",)
+
+
+@dataclasses.dataclass(frozen=True)
+class MixingConfig:
+    mode: str = "cutmix"  # cutmix | classmix | none
+    rows: int = 2
+    cols: int = 4
+    num_cells: int = 2
+
+
+@dataclasses.dataclass(frozen=True)
+class MotionGateConfig:
+    enabled: bool = True
+    window: int = 300
+    factor: float = 10.0
+
+
+@dataclasses.dataclass(frozen=True)
+class AdaptConfig:
+    updates: bool = True  # false: "only source" (the pretrained model, never updated)
+    lr: float = 1e-4
+    batch: BatchComposition = BatchComposition()
+    loss_weights: AdaptWeights = AdaptWeights()
+    trainable: TrainableConfig = TrainableConfig()
+    ema: EmaConfig = EmaConfig()
+    mixing: MixingConfig = MixingConfig()
+    motion_gate: MotionGateConfig = MotionGateConfig()
+    color_jitter: ColorJitterConfig = ColorJitterConfig()
+    adapt_fraction: float = 0.7
+    checkpoint_every: int = 50
+    keep_checkpoints: int = 2
+    log_every: int = 10
+
+
+@dataclasses.dataclass(frozen=True)
+class ReplayBufferConfig:
+    source_size: int = 300
+    target_size: int = 300
+    source_sampling: str = "rcs"  # rcs | random
+    target_sampling: str = "diversity"  # diversity | random
+    temperature: float = 0.01
+    similarity_threshold: float = 0.95
+    max_bytes: int | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    min_depth: float = 0.1
+    max_depth: float = 80.0
+    center_threshold: float = 0.1
+    nms_kernel: int = 7
+    top_k: int = 200
+    exclude_classes: tuple[str, ...] = ()
+    max_frames: int | None = None  # protocol 3: evaluate at most this many source-val frames
+
+
+@dataclasses.dataclass(frozen=True)
+class StageConfig:
+    """One target domain of a multi-domain run (S -> T1 -> T2); state and buffers carry over."""
+
+    target: DataConfig = DataConfig()
+    ema_alpha: float = 0.99
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    method: str = "codeps"
+    seed: int = 0
+    model: ModelConfig = ModelConfig()
+    source: DataConfig = DataConfig(domain="source")
+    source_val: DataConfig = DataConfig(domain="source", split="val")
+    target: DataConfig = DataConfig(domain="target")
+    stages: tuple[StageConfig, ...] = ()
+    losses: LossesConfig = LossesConfig()
+    pretrain: PretrainConfig = PretrainConfig()
+    adapt: AdaptConfig = AdaptConfig()
+    replay_buffer: ReplayBufferConfig = ReplayBufferConfig()
+    eval: EvalConfig = EvalConfig()
+    cache_dir: str | None = None
+
+    def validate(self) -> "Config":
+        """Checks values that the types alone do not (names the key in the error)."""
+        checks = [
+            ("model.encoder_depth", self.model.encoder_depth in (18, 34, 50, 101)),
+            ("model.pose_encoder_depth", self.model.pose_encoder_depth in (18, 34)),
+            ("adapt.mixing.mode", self.adapt.mixing.mode in ("cutmix", "classmix", "none")),
+            ("replay_buffer.source_sampling", self.replay_buffer.source_sampling in ("rcs", "random")),
+            ("replay_buffer.target_sampling",
+             self.replay_buffer.target_sampling in ("diversity", "random")),
+            ("adapt.ema.alpha", 0.0 <= self.adapt.ema.alpha <= 1.0),
+            ("adapt.adapt_fraction", 0.0 < self.adapt.adapt_fraction <= 1.0),
+            ("adapt.batch.online", self.adapt.batch.online == 1),
+            ("adapt.batch.source_replay", self.adapt.batch.source_replay >= 0),
+            ("adapt.batch.target_replay", self.adapt.batch.target_replay >= 0),
+            ("adapt.batch.mixed",
+             0 <= self.adapt.batch.mixed <= self.adapt.batch.source_replay),
+            ("losses.semantic_loss.top_k", 0.0 < self.losses.semantic_loss.top_k <= 1.0),
+            ("adapt.checkpoint_every", self.adapt.checkpoint_every >= 1),
+            ("pretrain.batch_size", self.pretrain.batch_size >= 1),
+            ("replay_buffer.target_size", self.replay_buffer.target_size >= 1),
+            ("replay_buffer.source_size", self.replay_buffer.source_size >= 1),
+        ]
+        for key, ok in checks:
+            if not ok:
+                raise ConfigError(f"config key {key!r} has an invalid value: {_get(self, key)!r}")
+        for module in self.adapt.ema.modules:
+            if module not in TrainableConfig.__dataclass_fields__:
+                raise ConfigError(f"config key 'adapt.ema.modules' names unknown module {module!r}")
+        return self
+
+
+def _get(obj: Any, dotted: str) -> Any:
+    for part in dotted.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+# ----------------------------------------------------------------------------- typed loading
+
+
+def _coerce(tp: Any, value: Any, key: str) -> Any:
+    """Returns `value` converted to type `tp`, or raises ConfigError naming `key`."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(arg, value, key)
+            except ConfigError as e:
+                errors.append(str(e))
+        raise ConfigError(errors[0] if errors else f"config key {key!r}: bad value {value!r}")
+    if dataclasses.is_dataclass(tp):
+        if isinstance(value, tp):
+            return value
+        if not isinstance(value, dict):
+            raise ConfigError(f"config key {key!r} must be a mapping, got {type(value).__name__}")
+        return _from_dict(tp, value, key)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"config key {key!r} must be a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(args[0], v, f"{key}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(f"config key {key!r} must have {len(args)} entries, got {len(value)}")
+        return tuple(_coerce(a, v, f"{key}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"config key {key!r} must be true or false, got {value!r}")
+    if tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise ConfigError(f"config key {key!r} must be an integer, got {value!r}")
+    if tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise ConfigError(f"config key {key!r} must be a number, got {value!r}")
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        raise ConfigError(f"config key {key!r} must be a string, got {value!r}")
+    raise ConfigError(f"config key {key!r}: unsupported type {tp}")
+
+
+def _from_dict(cls: type, data: dict, prefix: str = "") -> Any:
+    hints = typing.get_type_hints(cls)
+    fields = {f.name for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for name, value in data.items():
+        key = f"{prefix}.{name}" if prefix else str(name)
+        if name not in fields:
+            raise ConfigError(f"unknown config key {key!r} (known: {', '.join(sorted(fields))})")
+        kwargs[name] = _coerce(hints[name], value, key)
+    return cls(**kwargs)
+
+
+def to_dict(config: Any) -> Any:
+    """The config as plain YAML-able python values (tuples become lists)."""
+    if dataclasses.is_dataclass(config):
+        return {f.name: to_dict(getattr(config, f.name)) for f in dataclasses.fields(config)}
+    if isinstance(config, (tuple, list)):
+        return [to_dict(v) for v in config]
+    return config
+
+
+def _parse_override(item: str) -> tuple[list[str], Any]:
+    if "=" not in item:
+        raise ConfigError(f"override {item!r} must look like KEY=VALUE (e.g. adapt.ema.alpha=0.9)")
+    key, raw = item.split("=", 1)
+    try:
+        value = yaml.safe_load(raw)
+    except yaml.YAMLError as e:
+        raise ConfigError(f"override {item!r}: cannot parse value {raw!r}: {e}") from None
+    return key.strip().split("."), value
+
+
+def merge_overrides(data: dict, overrides: typing.Sequence[str]) -> dict:
+    """Applies dotted `KEY=VALUE` overrides (values parsed as YAML) to a nested dict copy."""
+    import copy
+
+    data = copy.deepcopy(data)
+    for item in overrides:
+        path, value = _parse_override(item)
+        node = data
+        for part in path[:-1]:
+            child = node.get(part)
+            if child is None:
+                child = node[part] = {}
+            if not isinstance(child, dict):
+                raise ConfigError(f"override {item!r}: {part!r} is not a mapping")
+            node = child
+        node[path[-1]] = value
+    return data
+
+
+def from_dict(data: dict | None, overrides: typing.Sequence[str] = ()) -> Config:
+    data = merge_overrides(data or {}, overrides)
+    return _from_dict(Config, data).validate()
+
+
+def _deep_merge(base: dict, update: dict) -> dict:
+    out = dict(base)
+    for k, v in update.items():
+        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def read_yaml(path: Path, _seen: tuple[Path, ...] = ()) -> dict:
+    """A config file as a dict; a top-level `base: FILE` (relative to this file) is merged under it."""
+    if not path.is_file():
+        raise ConfigError(f"config file {str(path)!r} does not exist")
+    if path.resolve() in _seen:
+        raise ConfigError(f"config file {str(path)!r} includes itself through 'base'")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"config file {str(path)!r} is not valid YAML: {e}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {str(path)!r} must hold a mapping at the top level")
+    base = data.pop("base", None)
+    if base is not None:
+        if not isinstance(base, str):
+            raise ConfigError(f"config key 'base' in {str(path)!r} must be a file name")
+        data = _deep_merge(read_yaml(path.parent / base, _seen + (path.resolve(),)), data)
+    return data
+
+
+def load_config(path: str | Path | None, overrides: typing.Sequence[str] = ()) -> Config:
+    """Reads a YAML config (or the defaults when `path` is None) and applies overrides."""
+    data: dict = {}
+    if path is not None:
+        path = Path(path)
+        data = read_yaml(path)
+    try:
+        return from_dict(data, overrides)
+    except ConfigError as e:
+        where = f" in {str(path)!r}" if path is not None else ""
+        raise ConfigError(f"{e}{where}") from None
+
+
+def dump_config(config: Config) -> str:
+    return yaml.safe_dump(to_dict(config), sort_keys=False)
