@@ -1,0 +1,164 @@
+"""ResNet encoders (18/34/50/101) in the torchvision layout, returning the five stage features."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+
+# Blocks per stage and whether the stage is made of bottleneck blocks (torchvision's table).
+STAGE_SIZES: dict[int, tuple[int, int, int, int]] = {
+    18: (2, 2, 2, 2),
+    34: (3, 4, 6, 3),
+    50: (3, 4, 6, 3),
+    101: (3, 4, 23, 3),
+}
+BOTTLENECK: dict[int, bool] = {18: False, 34: False, 50: True, 101: True}
+
+# torchvision initialises convolutions with kaiming_normal_(mode="fan_out", nonlinearity="relu").
+_kaiming_fan_out = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
+
+
+def feature_channels(depth: int) -> tuple[int, int, int, int, int]:
+    """Channels of the five encoder features.
+
+    Args:
+      depth: ResNet depth, one of 18, 34, 50, 101.
+
+    Returns:
+      (c_1/2, c_1/4, c_1/8, c_1/16, c_1/32), e.g. (64, 256, 512, 1024, 2048) for ResNet-101.
+    """
+    _check_depth(depth)
+    if BOTTLENECK[depth]:
+        return (64, 256, 512, 1024, 2048)
+    return (64, 64, 128, 256, 512)
+
+
+def _check_depth(depth: int) -> None:
+    if depth not in STAGE_SIZES:
+        raise ValueError(f"ResNet depth must be one of {sorted(STAGE_SIZES)}, got {depth}")
+
+
+def _conv(features: int, kernel: int, stride: int, name: str) -> nn.Conv:
+    # Explicit symmetric zero padding (PyTorch semantics); "SAME" pads asymmetrically for stride 2.
+    pad = kernel // 2
+    return nn.Conv(features, (kernel, kernel), strides=(stride, stride),
+                   padding=((pad, pad), (pad, pad)), use_bias=False,
+                   kernel_init=_kaiming_fan_out, name=name)
+
+
+def _bn(train: bool, name: str) -> nn.BatchNorm:
+    # PyTorch momentum 0.1 == Flax momentum 0.9 (weight of the old running value).
+    return nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5, name=name)
+
+
+class BasicBlock(nn.Module):
+    """torchvision BasicBlock: two 3x3 convolutions with a residual connection.
+
+    Attributes:
+      planes: output channels.
+      stride: stride of the first convolution (and of the downsample projection).
+      downsample: whether the shortcut is a 1x1 conv + BN projection.
+    """
+
+    planes: int
+    stride: int = 1
+    downsample: bool = False
+
+    @nn.compact
+    def __call__(self, x: jax.Array, *, train: bool) -> jax.Array:
+        identity = x
+        y = _conv(self.planes, 3, self.stride, "conv1")(x)
+        y = nn.relu(_bn(train, "bn1")(y))
+        y = _conv(self.planes, 3, 1, "conv2")(y)
+        y = _bn(train, "bn2")(y)
+        if self.downsample:
+            identity = _conv(self.planes, 1, self.stride, "downsample_conv")(x)
+            identity = _bn(train, "downsample_bn")(identity)
+        return nn.relu(y + identity)
+
+
+class Bottleneck(nn.Module):
+    """torchvision Bottleneck (v1.5: the stride sits on the 3x3 convolution), expansion 4.
+
+    Attributes:
+      planes: width of the bottleneck; the block outputs 4 * planes channels.
+      stride: stride of the 3x3 convolution (and of the downsample projection).
+      downsample: whether the shortcut is a 1x1 conv + BN projection.
+    """
+
+    planes: int
+    stride: int = 1
+    downsample: bool = False
+
+    @nn.compact
+    def __call__(self, x: jax.Array, *, train: bool) -> jax.Array:
+        identity = x
+        y = _conv(self.planes, 1, 1, "conv1")(x)
+        y = nn.relu(_bn(train, "bn1")(y))
+        y = _conv(self.planes, 3, self.stride, "conv2")(y)
+        y = nn.relu(_bn(train, "bn2")(y))
+        y = _conv(self.planes * 4, 1, 1, "conv3")(y)
+        y = _bn(train, "bn3")(y)
+        if self.downsample:
+            identity = _conv(self.planes * 4, 1, self.stride, "downsample_conv")(x)
+            identity = _bn(train, "downsample_bn")(identity)
+        return nn.relu(y + identity)
+
+
+class ResNet(nn.Module):
+    """ResNet encoder with torchvision's layout; submodules are named like the torch keys.
+
+    Parameter tree: conv1, bn1, layer{1..4}_{k}/{conv1, bn1, conv2, bn2[, conv3, bn3]
+    [, downsample_conv, downsample_bn]} (torch: encoder.layer{n}.{k}.downsample.{0,1}).
+
+    Attributes:
+      depth: 18, 34, 50 or 101.
+      in_channels: channels of the input (3 for one RGB image, 6 for two stacked frames).
+    """
+
+    depth: int = 18
+    in_channels: int = 3
+
+    @nn.compact
+    def __call__(self, x: jax.Array, *, train: bool) -> tuple[jax.Array, ...]:
+        """Run the encoder.
+
+        Args:
+          x: [B, H, W, in_channels] float32, already ImageNet-normalised. H and W should be
+            multiples of 32 for the decoders to line up (not enforced here).
+          train: BatchNorm uses batch statistics (and updates `batch_stats`) when True.
+
+        Returns:
+          Five features: relu(bn1(conv1)) at 1/2, layer1 (after the max pool) at 1/4, layer2 at
+          1/8, layer3 at 1/16, layer4 at 1/32; channels as `feature_channels(depth)`.
+        """
+        _check_depth(self.depth)
+        if x.ndim != 4 or x.shape[-1] != self.in_channels:
+            raise ValueError(f"ResNet expects [B, H, W, {self.in_channels}], got shape {x.shape}")
+        block_cls = Bottleneck if BOTTLENECK[self.depth] else BasicBlock
+        expansion = 4 if BOTTLENECK[self.depth] else 1
+
+        y = nn.Conv(64, (7, 7), strides=(2, 2), padding=((3, 3), (3, 3)), use_bias=False,
+                    kernel_init=_kaiming_fan_out, name="conv1")(x)
+        y = nn.relu(_bn(train, "bn1")(y))
+        features = [y]
+        # max_pool pads with -inf, like torch.nn.MaxPool2d(3, 2, padding=1).
+        y = nn.max_pool(y, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
+        in_planes = 64
+        for stage, (num_blocks, planes) in enumerate(
+                zip(STAGE_SIZES[self.depth], (64, 128, 256, 512)), start=1):
+            for k in range(num_blocks):
+                stride = 2 if (k == 0 and stage > 1) else 1
+                downsample = k == 0 and (stride != 1 or in_planes != planes * expansion)
+                y = block_cls(planes, stride, downsample, name=f"layer{stage}_{k}")(y, train=train)
+                in_planes = planes * expansion
+            features.append(y)
+        return tuple(features)
+
+
+def stage_sizes(depth: int) -> Sequence[int]:
+    """Blocks per stage for a ResNet depth (e.g. (3, 4, 23, 3) for 101)."""
+    _check_depth(depth)
+    return STAGE_SIZES[depth]
