@@ -1,0 +1,593 @@
+"""The online loop: stream -> protocol-1 metrics -> one adaptation step -> buffers -> checkpoints.
+
+Then protocol 2 (the frozen adapted model on the last 30 % of the stream) and protocol 3 (the
+adapted model on the source validation split). Host-side work (buffers, metrics, files) lives here
+and nowhere in the jitted core.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import signal
+import time
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from codeps_jax import report, steps
+from codeps_jax.checkpoint import architecture_of, save_model
+from codeps_jax.buffers import SourceBuffer, TargetBuffer, effective_capacity, rare_class_sample, random_sample
+from codeps_jax.classes import CLASS_NAMES, IGNORE_LABEL, LABEL_DIVISOR, NUM_CLASSES, THING_IDS
+from codeps_jax.config import Config, DataConfig, StageConfig
+from codeps_jax.data.datasets import open_dataset
+from codeps_jax.data.sample import Sample, resize_sample
+from codeps_jax.errors import BadFrameError, CheckpointError, UserError
+from codeps_jax.metrics import DepthAccumulator, PanopticAccumulator, SemanticAccumulator, depth_errors
+from codeps_jax.models.codeps import CoDEPSNet
+from codeps_jax.panoptic import instance_targets
+from codeps_jax.run_state import latest_run, load_run, save_run
+from codeps_jax.state import TrainState, create_train_state, make_optimizer
+
+log = logging.getLogger("codeps_jax")
+
+
+# ------------------------------------------------------------------------------------ settings
+
+
+def adapt_settings(config: Config, ema_alpha: float | None = None) -> steps.AdaptSettings:
+    a, l = config.adapt, config.losses
+    trainable = tuple(m for m, on in a.trainable.as_dict().items() if on)
+    return steps.AdaptSettings(
+        trainable=trainable,
+        ema_modules=tuple(a.ema.modules),
+        ema_alpha=a.ema.alpha if ema_alpha is None else ema_alpha,
+        w_depth_recon=a.loss_weights.depth_recon,
+        w_depth_smooth=a.loss_weights.depth_smooth,
+        w_semantic_source=a.loss_weights.semantic_source,
+        w_semantic_mix=a.loss_weights.semantic_mix,
+        num_mixed=a.batch.mixed,
+        mixing=a.mixing.mode,
+        mix_rows=a.mixing.rows,
+        mix_cols=a.mixing.cols,
+        mix_cells=a.mixing.num_cells,
+        motion_gate=a.motion_gate.enabled,
+        motion_factor=a.motion_gate.factor,
+        jitter=steps.JitterSettings(**dataclasses.asdict(a.color_jitter)),
+        loss=loss_settings(config),
+        post=post_settings(config),
+    )
+
+
+def loss_settings(config: Config) -> steps.LossSettings:
+    l = config.losses
+    return steps.LossSettings(
+        num_scales=l.photometric.num_scales,
+        photometric_on_normalized=l.photometric.on_normalized,
+        top_k_fraction=l.semantic_loss.top_k,
+        on_probabilities=l.semantic_loss.on_probabilities,
+        instance_weighted=l.instance_loss.weighted,
+    )
+
+
+def post_settings(config: Config) -> steps.PostProcessSettings:
+    e = config.eval
+    return steps.PostProcessSettings(center_threshold=e.center_threshold, nms_kernel=e.nms_kernel,
+                                     top_k=e.top_k)
+
+
+def open_data(cfg: DataConfig, cache_dir: str | None, *, stream: str | None = None) -> Any:
+    """The dataset or stream a DataConfig describes (`stream` overrides it with a folder/video)."""
+    if stream is not None:
+        kind = "video" if Path(stream).is_file() else "folder"
+        return open_dataset(kind, root=stream, hw=cfg.hw, intrinsics=cfg.intrinsics,
+                            domain=cfg.domain or "stream")
+    return open_dataset(cfg.kind, root=cfg.root, split=cfg.split, hw=cfg.hw, domain=cfg.domain,
+                        num_frames=cfg.num_frames, seed=cfg.seed, intrinsics=cfg.intrinsics,
+                        sequence=cfg.sequence, cache_dir=cache_dir)
+
+
+def panoptic_targets(sample: Sample, config: Config) -> dict[str, np.ndarray]:
+    """Center/offset targets and CE pixel weights (3 on small instances, 0 on void, 1 elsewhere).
+
+    The small-instance area (4096 px at Cityscapes' full 1024x2048) scales with the image area.
+    """
+    il = config.losses.instance_loss
+    h, w = sample.hw
+    area = max(1, int(round(il.small_instance_area * (h * w) / (1024 * 2048))))
+    inst = sample.instance if sample.instance is not None else np.zeros(sample.hw, np.int32)
+    return instance_targets(sample.semantic, inst, sigma=il.sigma, small_instance_area=area,
+                            small_instance_weight=il.small_instance_weight)
+
+
+def gt_panoptic(semantic: np.ndarray, instance: np.ndarray | None) -> np.ndarray:
+    """Ground-truth panoptic map: class*1000 (+ k for thing instances), void as 255*1000."""
+    pan = semantic.astype(np.int64) * LABEL_DIVISOR
+    if instance is not None:
+        has = instance >= LABEL_DIVISOR
+        pan = np.where(has, instance.astype(np.int64), pan)
+    return pan
+
+
+def _k_array(sample: Sample) -> np.ndarray:
+    return np.asarray(sample.intrinsics, np.float32)
+
+
+def check_size(hw: tuple[int, int], what: str) -> None:
+    if hw[0] % 32 or hw[1] % 32:
+        raise UserError(f"{what}: image size {hw[0]}x{hw[1]} must be a multiple of 32 in both "
+                        f"dimensions (set height/width in the config)")
+
+
+# --------------------------------------------------------------------------------- evaluation
+
+
+class ProtocolMetrics:
+    """Accumulates semantic IoU, PQ and depth errors of one protocol, checkpointable."""
+
+    def __init__(self, exclude: tuple[int, ...] = (), min_depth=0.1, max_depth=80.0):
+        self.exclude = exclude
+        self.min_depth, self.max_depth = min_depth, max_depth
+        self.semantic = SemanticAccumulator(NUM_CLASSES, exclude=exclude)
+        self.panoptic = PanopticAccumulator(NUM_CLASSES, THING_IDS, exclude=exclude)
+        self.depth = DepthAccumulator()
+        self.frames = 0
+        self.labelled = 0
+
+    def update(self, pred: dict, sample: Sample) -> None:
+        self.frames += 1
+        if sample.semantic is not None:
+            self.labelled += 1
+            self.semantic.update(pred["semantic"], sample.semantic)
+            self.panoptic.update(pred["panoptic"], gt_panoptic(sample.semantic, sample.instance))
+        if sample.depth is not None and np.any(sample.depth > 0):
+            errs = _depth_errors(pred["depth"], sample.depth, self.min_depth, self.max_depth)
+            self.depth.update(jax.device_get(errs))
+
+    def result(self) -> dict:
+        out: dict[str, Any] = {"frames": self.frames, "labelled_frames": self.labelled}
+        if self.labelled:
+            sem = self.semantic.result()
+            pan = self.panoptic.result()
+            out.update(miou=_pct(sem["miou"]), pq=_nan(pan["pq"]), sq=_nan(pan["sq"]),
+                       rq=_nan(pan["rq"]), pq_th=_nan(pan.get("pq_th")), pq_st=_nan(pan.get("pq_st")),
+                       class_iou={n: _pct(v) for n, v in zip(CLASS_NAMES, sem["iou"])})
+        else:
+            out.update(miou=None, pq=None, sq=None, rq=None, class_iou={})
+        d = self.depth.result() if self.depth.count else {}
+        for k in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"):
+            out[k] = _nan(d.get(k))
+        return out
+
+    def state_dict(self) -> dict:
+        return {"semantic": self.semantic.state_dict(), "panoptic": self.panoptic.state_dict(),
+                "depth": self.depth.state_dict(), "frames": self.frames, "labelled": self.labelled}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.semantic.load_state_dict(d["semantic"])
+        self.panoptic.load_state_dict(d["panoptic"])
+        self.depth.load_state_dict(d["depth"])
+        self.frames, self.labelled = int(d["frames"]), int(d["labelled"])
+
+
+def _depth_errors(pred, gt, min_depth, max_depth):
+    return depth_errors(jnp.asarray(pred), jnp.asarray(gt, jnp.float32), min_depth=min_depth,
+                        max_depth=max_depth)  # jitted inside, min/max static
+
+
+def _pct(v) -> float | None:
+    v = _nan(v)
+    return None if v is None else 100.0 * v
+
+
+def _nan(v) -> float | None:
+    if v is None:
+        return None
+    v = float(v)
+    return None if math.isnan(v) else v
+
+
+def exclude_ids(config: Config) -> tuple[int, ...]:
+    bad = [n for n in config.eval.exclude_classes if n not in CLASS_NAMES]
+    if bad:
+        raise UserError(f"config key 'eval.exclude_classes' names unknown classes {bad}")
+    return tuple(CLASS_NAMES.index(n) for n in config.eval.exclude_classes)
+
+
+def make_predict(net: CoDEPSNet, config: Config) -> Callable:
+    return jax.jit(lambda params, stats, images: steps.predict(net, params, stats, images,
+                                                               post_settings(config)))
+
+
+def evaluate(net: CoDEPSNet, params: dict, batch_stats: dict, dataset: Any, config: Config, *,
+             indices: Iterable[int] | None = None, predict_fn: Callable | None = None,
+             desc: str = "evaluate", skipped: list | None = None) -> dict:
+    """Metrics of a frozen model (EMA params) over `dataset[indices]`; bad frames are skipped."""
+    predict_fn = predict_fn or make_predict(net, config)
+    acc = ProtocolMetrics(exclude_ids(config), config.eval.min_depth, config.eval.max_depth)
+    indices = list(range(len(dataset))) if indices is None else list(indices)
+    for i in tqdm(indices, desc=desc, leave=False, dynamic_ncols=True):
+        try:
+            sample = dataset[i]
+        except BadFrameError as e:
+            log.warning("skipping frame %d: %s", i, e)
+            if skipped is not None:
+                skipped.append(str(e))
+            continue
+        out = jax.device_get(predict_fn(params, batch_stats, sample.frames[1][None]))
+        acc.update({k: v[0] for k, v in out.items()}, sample)
+    return acc.result()
+
+
+# --------------------------------------------------------------------------------- the buffers
+
+
+def target_spec(hw: tuple[int, int]) -> dict:
+    h, w = hw
+    return {"frames": ((3, h, w, 3), np.uint8), "intrinsics": ((4,), np.float32)}
+
+
+def source_spec(hw: tuple[int, int]) -> dict:
+    h, w = hw
+    return {"frames": ((3, h, w, 3), np.uint8), "intrinsics": ((4,), np.float32),
+            "semantic": ((h, w), np.uint8), "semantic_weights": ((h, w), np.float32)}
+
+
+def build_source_buffer(config: Config, source: Any, hw: tuple[int, int]) -> SourceBuffer:
+    """The offline source buffer: rare class sampling (or random) over the labelled source set."""
+    rb = config.replay_buffer
+    spec = source_spec(hw)
+    capacity = min(effective_capacity(rb.source_size, spec, rb.max_bytes), len(source))
+    rng = np.random.default_rng(config.seed + 17)
+    if rb.source_sampling == "rcs":
+        counts = source.class_pixel_counts()
+        picks = rare_class_sample(counts, capacity, temperature=rb.temperature, rng=rng)
+    else:
+        picks = random_sample(len(source), capacity, rng)
+    buffer = SourceBuffer(spec, len(picks), seed=config.seed + 1)
+    for i in tqdm(picks, desc="source buffer", leave=False, dynamic_ncols=True):
+        try:
+            s = resize_sample(source[int(i)], hw)
+        except BadFrameError as e:
+            log.warning("source buffer: skipping %s", e)
+            continue
+        if s.semantic is None:
+            raise UserError(f"source sample {s.name!r} has no semantic labels")
+        buffer.add({"frames": s.frames, "intrinsics": _k_array(s), "semantic": s.semantic,
+                    "semantic_weights": panoptic_targets(s, config)["semantic_weights"]}, domain=s.domain or "source")
+    if len(buffer) == 0:
+        raise UserError("the source buffer is empty: no usable source frame")
+    log.info("source buffer: %d items, %.1f MB", len(buffer), buffer.nbytes / 1e6)
+    return buffer
+
+
+def make_target_buffer(config: Config, hw: tuple[int, int], feature_dim: int) -> TargetBuffer:
+    rb = config.replay_buffer
+    spec = target_spec(hw)
+    capacity = effective_capacity(rb.target_size, spec, rb.max_bytes)
+    if capacity < 1:
+        raise UserError(f"replay_buffer.max_bytes={rb.max_bytes} leaves room for no target frame")
+    return TargetBuffer(spec, capacity, feature_dim, threshold=rb.similarity_threshold,
+                        strategy=rb.target_sampling, seed=config.seed + 2)
+
+
+def assemble_batch(sample: Sample, target_buffer: TargetBuffer, source_buffer: SourceBuffer,
+                   config: Config) -> dict:
+    """One fixed-shape numpy batch; empty target slots are copies of the online frame, weight 0."""
+    nt, ns = config.adapt.batch.target_replay, config.adapt.batch.source_replay
+    k = _k_array(sample)
+    batch = {"online": sample.frames, "online_k": k}
+    t_idx = target_buffer.sample(nt) if nt else np.zeros(0, np.int64)
+    tgt = target_buffer.get(t_idx) if len(t_idx) else {"frames": np.zeros((0,) + sample.frames.shape, np.uint8),
+                                                       "intrinsics": np.zeros((0, 4), np.float32)}
+    if len(t_idx) and tgt["frames"].shape[2:4] != sample.frames.shape[1:3]:
+        # replay frames of an earlier stage (S -> T1 -> T2) at another size: fit them to this one
+        fitted = [resize_sample(Sample(frames=f, intrinsics=tuple(float(v) for v in kk)), sample.hw)
+                  for f, kk in zip(tgt["frames"], tgt["intrinsics"])]
+        tgt = {"frames": np.stack([r.frames for r in fitted]),
+               "intrinsics": np.stack([_k_array(r) for r in fitted])}
+    pad = nt - len(t_idx)
+    batch["target"] = np.concatenate([tgt["frames"], np.repeat(sample.frames[None], pad, 0)])
+    batch["target_k"] = np.concatenate([tgt["intrinsics"], np.repeat(k[None], pad, 0)])
+    batch["target_valid"] = np.concatenate([np.ones(len(t_idx)), np.zeros(pad)]).astype(np.float32)
+    if ns:
+        src = source_buffer.get(source_buffer.sample(ns))
+    else:  # baselines without source replay: empty, fixed-shape placeholders
+        src = {n: np.zeros((0, 1, 1, 1, 3) if n == "frames" else (0, 4) if n == "intrinsics"
+                           else (0, 1, 1), np.uint8 if n in ("frames", "semantic") else np.float32)
+               for n in ("frames", "intrinsics", "semantic", "semantic_weights")}
+    batch["source"] = src["frames"]
+    batch["source_k"] = src["intrinsics"]
+    batch["source_semantic"] = src["semantic"]
+    batch["source_weights"] = src["semantic_weights"]
+    return batch
+
+
+# ------------------------------------------------------------------------------ the online run
+
+
+class _Stop(Exception):
+    """Raised inside the stream loop after SIGTERM/SIGINT, once the checkpoint is written."""
+
+
+def _stages(config: Config) -> tuple[StageConfig, ...]:
+    """The target domains of the run: `stages` (S -> T1 -> T2 ...) or just `target`."""
+    if config.stages:
+        return tuple(config.stages)
+    return (StageConfig(target=config.target, ema_alpha=config.adapt.ema.alpha),)
+
+
+def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, resume: bool = False,
+          max_frames: int | None = None, stream: str | None = None, method: str | None = None,
+          source=None, source_val=None, target=None, show_progress: bool = True) -> dict:
+    """Runs the online adaptation (or "only source" with adapt.updates=false) and protocols 1-3.
+
+    With `stages`, the domains are visited in order (S -> T1 -> T2); the train state and both
+    buffers (domain-tagged) carry over, each stage with its own EMA alpha; metrics.json then also
+    holds "stages" (per-stage protocols 1 and 2), its top-level protocols being the last stage's.
+    Writes metrics.json, curve.jsonl, table.md, a TensorBoard log and pictures into `out_dir`, and
+    checkpoints of the whole online state every `adapt.checkpoint_every` frames (and on SIGTERM /
+    SIGINT). Returns the metrics object.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    method = method or config.method
+    cache = config.cache_dir
+    stages = _stages(config)
+    if stream is not None and len(stages) > 1:
+        raise UserError("--stream replaces the target of a single-stage run; the config has stages")
+    targets = []
+    for i, stage in enumerate(stages):
+        ds = target if (target is not None and i == 0) else open_data(stage.target, cache,
+                                                                      stream=stream)
+        n_total = len(ds) if max_frames is None else min(len(ds), max_frames)
+        if n_total < 2:
+            raise UserError(f"the target stream of stage {i} has {n_total} usable frames; "
+                            f"at least 2 are needed")
+        hw = stage.target.hw or _first_hw(ds)
+        check_size(hw, f"target of stage {i}")
+        targets.append((ds, n_total, max(1, int(round(config.adapt.adapt_fraction * n_total))), hw))
+    hw_buffer = targets[0][3]
+
+    predict_fn = make_predict(net, config)
+    initial = jax.tree.map(jnp.copy, variables)
+    updates = config.adapt.updates
+    trainable = tuple(m for m, on in config.adapt.trainable.as_dict().items() if on)
+    tx = make_optimizer(config.adapt.lr)
+    state = create_train_state(variables, tx=tx, trainable=trainable,
+                               key=jax.random.PRNGKey(config.seed),
+                               motion_window=config.adapt.motion_gate.window)
+    source_buffer = target_buffer = None
+    if updates:
+        if config.adapt.batch.source_replay:
+            source = source if source is not None else open_data(config.source, cache)
+            hw_s = config.source.hw or _first_hw(source)
+            check_size(hw_s, "source")
+            source_buffer = build_source_buffer(config, source, hw_s)
+        target_buffer = make_target_buffer(config, hw_buffer,
+                                           int(_feature_dim(net, variables, hw_buffer)))
+
+    exclude = exclude_ids(config)
+    new_metrics = lambda: ProtocolMetrics(exclude, config.eval.min_depth, config.eval.max_depth)
+    p1 = new_metrics()
+    curve: list[dict] = []
+    skipped: list[str] = []
+    finished: list[dict] = []  # per-stage results of the stages already done
+    stage_index, position = 0, 0
+    ckpt_root = out_dir / "checkpoints"
+    n_frames = sum(t[1] for t in targets)
+    if resume:
+        path = latest_run(ckpt_root)
+        if path is None:
+            log.info("no checkpoint under %s: starting from the beginning", ckpt_root)
+        else:
+            state, host = load_run(path, state)
+            if host.get("method") != method or host.get("n_frames") != n_frames:
+                raise CheckpointError(f"checkpoint {path} belongs to another run "
+                                      f"(method {host.get('method')!r}, {host.get('n_frames')} frames)")
+            stage_index, position = int(host["stage"]), int(host["position"])
+            p1.load_state_dict(host["p1"])
+            curve, skipped, finished = host["curve"], host["skipped"], host["finished"]
+            if source_buffer is not None:
+                source_buffer.load_state_dict(host["source_buffer"])
+            if target_buffer is not None:
+                target_buffer.load_state_dict(host["target_buffer"])
+            log.info("resumed from %s at stage %d, frame %d", path, stage_index, position)
+
+    def checkpoint(stage: int, frame: int, tag: int) -> None:
+        host = {"method": method, "n_frames": n_frames, "stage": stage, "position": frame,
+                "p1": p1.state_dict(), "curve": curve, "skipped": skipped, "finished": finished}
+        if source_buffer is not None:
+            host["source_buffer"] = source_buffer.state_dict()
+        if target_buffer is not None:
+            host["target_buffer"] = target_buffer.state_dict()
+        save_run(ckpt_root, tag, state, host, keep=config.adapt.keep_checkpoints)
+
+    stop = {"signal": None}
+
+    def on_signal(signum, _frame):
+        stop["signal"] = signum
+
+    old_handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    tb = report.TensorBoardLogger(out_dir / "tensorboard")
+    offsets = np.cumsum([0] + [t[2] for t in targets])  # global frame tags across stages
+    try:
+        while stage_index < len(stages):
+            ds, n_total, n_adapt, hw_t = targets[stage_index]
+            stage = stages[stage_index]
+            step_fn = (steps.make_adapt_step(net, tx, adapt_settings(config, stage.ema_alpha))
+                       if updates else None)
+            bar = tqdm(total=n_adapt, initial=position, desc=f"{method}: adapt"
+                       + (f" (stage {stage_index + 1}/{len(stages)})" if len(stages) > 1 else ""),
+                       dynamic_ncols=True, disable=not show_progress)
+            t0, done_here = time.perf_counter(), 0
+            try:
+                while position < n_adapt:
+                    i = position
+                    position += 1
+                    tag = int(offsets[stage_index]) + position
+                    try:
+                        sample = _checked(resize_sample(ds[i], hw_t), i)
+                    except BadFrameError as e:
+                        log.warning("skipping frame %d: %s", i, e)
+                        skipped.append(str(e))
+                        bar.update(1)
+                        continue
+                    if updates:
+                        batch = assemble_batch(sample, target_buffer, source_buffer, config)
+                        state, out = step_fn(state, batch)
+                        out = jax.device_get(out)
+                        if not out["accepted"]:
+                            log.warning("frame %d: non-finite loss or gradient, update rejected", i)
+                        buffered = resize_sample(sample, hw_buffer)
+                        target_buffer.maybe_add(
+                            {"frames": buffered.frames, "intrinsics": _k_array(buffered)},
+                            out["features"], domain=sample.domain or stage.target.domain or "target")
+                    else:
+                        out = jax.device_get(predict_fn(state.ema_params, state.batch_stats,
+                                                        sample.frames[1][None]))
+                        out = {k: v[0] for k, v in out.items()}
+                    p1.update(out, sample)
+                    done_here += 1
+                    point = {"frame": i, **{k: p1.result().get(k) for k in ("miou", "pq", "abs_rel")}}
+                    if len(stages) > 1:
+                        point["stage"] = stage_index
+                    if updates:
+                        point.update(loss=float(out["loss"]), gated=bool(out["gated"]),
+                                     buffer=len(target_buffer))
+                        if i % config.adapt.log_every == 0:
+                            tb.scalars(tag, {k: float(out[k]) for k in
+                                             ("loss", "photometric", "ce_source", "ce_mix")})
+                            fps = done_here / max(time.perf_counter() - t0, 1e-9)
+                            bar.set_postfix(fps=f"{fps:.2f}", loss=f"{float(out['loss']):.3f}",
+                                            buf=len(target_buffer))
+                    curve.append(point)
+                    bar.update(1)
+                    if position % config.adapt.checkpoint_every == 0 or position == n_adapt:
+                        checkpoint(stage_index, position, tag)
+                    if stop["signal"] is not None:
+                        checkpoint(stage_index, position, tag)
+                        raise _Stop()
+            finally:
+                bar.close()
+            # Protocol 2 of this stage: the frozen adapted (EMA) model on the rest of its stream.
+            p2 = evaluate(net, state.ema_params, state.batch_stats, _Resized(ds, hw_t), config,
+                          indices=range(n_adapt, n_total), predict_fn=predict_fn,
+                          desc=f"{method}: protocol 2", skipped=skipped)
+            finished.append({"domain": stage.target.domain, "frames": n_total,
+                             "protocol_1": p1.result(), "protocol_2": p2})
+            stage_index, position = stage_index + 1, 0
+            p1 = new_metrics()
+            if stage_index < len(stages):
+                checkpoint(stage_index, 0, int(offsets[stage_index]))
+    except _Stop:
+        log.warning("stopped by signal %s; resume with --resume", stop["signal"])
+        raise UserError(f"interrupted; checkpoint saved in {ckpt_root} (continue with --resume)") from None
+    finally:
+        for sig, handler in old_handlers.items():
+            signal.signal(sig, handler)
+
+    ema, stats = state.ema_params, state.batch_stats
+    # Protocol 3: the adapted model on the source validation split.
+    p3 = None
+    if config.source_val.kind:
+        val = source_val if source_val is not None else open_data(config.source_val, cache)
+        hw_v = config.source_val.hw or _first_hw(val)
+        n_val = len(val) if config.eval.max_frames is None else min(len(val), config.eval.max_frames)
+        p3 = evaluate(net, ema, stats, _Resized(val, hw_v), config, indices=range(n_val),
+                      predict_fn=predict_fn, desc=f"{method}: protocol 3")
+    last = finished[-1]
+    metrics = {
+        "method": method, "frames": n_frames, "skipped_frames": len(skipped),
+        "rejected_updates": int(state.rejected),
+        "protocol_1": last["protocol_1"], "protocol_2": last["protocol_2"], "protocol_3": p3,
+        "buffer_bytes": {"source": source_buffer.nbytes if source_buffer else 0,
+                         "target": target_buffer.nbytes if target_buffer else 0},
+        "target_buffer_size": len(target_buffer) if target_buffer else 0,
+    }
+    if target_buffer is not None:
+        metrics["target_buffer_domains"] = target_buffer.domain_counts()
+    if len(stages) > 1:
+        metrics["stages"] = finished
+    tb.scalars(n_frames, {f"{p}/{k}": metrics[p][k] for p in ("protocol_1", "protocol_2", "protocol_3")
+                          for k in ("miou", "pq", "abs_rel")
+                          if metrics[p] and metrics[p].get(k) is not None})
+    tb.close()
+    report.write_metrics(out_dir / "metrics.json", metrics)
+    with open(out_dir / "curve.jsonl", "w") as f:
+        for point in curve:
+            f.write(json.dumps(point) + "\n")
+    report.write_table(out_dir / "table.md", {method: metrics})
+    report.plot_curve({method: curve}, out_dir / "curve.png")
+    ds, n_total, n_adapt, hw_t = targets[-1]
+    _write_pictures(out_dir, initial, ema, stats, ds, hw_t, n_adapt, n_total, predict_fn)
+    save_model(out_dir / "adapted", {"params": ema, "batch_stats": stats}, architecture_of(net))
+    return metrics
+
+
+def _checked(sample: Sample, index: int) -> Sample:
+    """Rejects frames whose float inputs are not finite (a BadFrameError, so the frame is skipped)."""
+    if not np.isfinite(np.asarray(sample.intrinsics, np.float64)).all():
+        raise BadFrameError(f"frame {index} ({sample.name}): non-finite intrinsics {sample.intrinsics}")
+    if sample.depth is not None and not np.isfinite(sample.depth).all():
+        raise BadFrameError(f"frame {index} ({sample.name}): non-finite values in the depth map")
+    return sample
+
+
+class _Resized:
+    """A dataset view that resizes each sample to a fixed feed size."""
+
+    def __init__(self, dataset, hw):
+        self.dataset, self.hw = dataset, hw
+
+    def __len__(self):
+        return len(self.dataset)
+
+    def __getitem__(self, i):
+        return resize_sample(self.dataset[i], self.hw)
+
+
+def _first_hw(dataset) -> tuple[int, int]:
+    for i in range(min(len(dataset), 10)):
+        try:
+            h, w = dataset[i].hw
+            return (h // 32 * 32, w // 32 * 32)
+        except BadFrameError:
+            continue
+    raise UserError("no readable frame among the first 10 of the stream")
+
+
+def _feature_dim(net, variables, hw) -> int:
+    shapes = jax.eval_shape(lambda v, x: net.encode(v["params"]["encoder"], v["batch_stats"]["encoder"],
+                                                    x, train=False)[0], variables,
+                            jax.ShapeDtypeStruct((1, hw[0], hw[1], 3), jnp.float32))
+    return shapes[-1].shape[-1]
+
+
+def _write_pictures(out_dir, initial, ema, stats, target, hw, n_adapt, n_total, predict_fn,
+                    count=3) -> None:
+    """Depth colour maps, panoptic overlays and a before/after strip of frames of protocol 2."""
+    picks = np.unique(np.linspace(n_adapt, n_total - 1, count).round().astype(int))
+    images, before, after = [], [], []
+    for i in picks:
+        try:
+            s = resize_sample(target[int(i)], hw)
+        except BadFrameError:
+            continue
+        img = s.frames[1]
+        b = jax.device_get(predict_fn(initial["params"], initial["batch_stats"], img[None]))
+        a = jax.device_get(predict_fn(ema, stats, img[None]))
+        images.append(img)
+        before.append({"depth": b["depth"][0], "panoptic": b["panoptic"][0]})
+        after.append({"depth": a["depth"][0], "panoptic": a["panoptic"][0]})
+        report.save_png(out_dir / f"depth_{i:05d}.png", report.colorize_depth(a["depth"][0]))
+        report.save_png(out_dir / f"panoptic_{i:05d}.png",
+                        report.panoptic_overlay(img, a["panoptic"][0]))
+    if images:
+        report.save_png(out_dir / "before_after.png", report.before_after_strip(images, before, after))

@@ -1,0 +1,111 @@
+"""Pretraining on the labelled source domain: batches of triplets + panoptic targets -> jitted step."""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from codeps_jax import steps
+from codeps_jax.checkpoint import architecture_of, save_model
+from codeps_jax.config import Config, dump_config
+from codeps_jax.errors import BadFrameError, UserError
+from codeps_jax.models.codeps import CoDEPSNet
+from codeps_jax.data.sample import resize_sample
+from codeps_jax.online import check_size, loss_settings, open_data, panoptic_targets
+from codeps_jax.state import create_train_state, make_optimizer
+
+log = logging.getLogger("codeps_jax")
+
+
+def build_net(config: Config) -> CoDEPSNet:
+    m = config.model
+    return CoDEPSNet(encoder_depth=m.encoder_depth, pose_encoder_depth=m.pose_encoder_depth,
+                     num_classes=m.num_classes, thing_mask=m.thing_mask)
+
+
+def pretrain_settings(config: Config) -> steps.PretrainSettings:
+    p = config.pretrain
+    w = p.loss_weights
+    return steps.PretrainSettings(
+        w_depth_recon=w.depth_recon, w_depth_smooth=w.depth_smooth, w_semantic=w.semantic,
+        w_center=w.center, w_offset=w.offset, flip=p.flip,
+        jitter=steps.JitterSettings(brightness=p.color_jitter.brightness,
+                                    contrast=p.color_jitter.contrast,
+                                    saturation=p.color_jitter.saturation, hue=p.color_jitter.hue),
+        loss=loss_settings(config))
+
+
+def training_example(sample, config: Config) -> dict[str, np.ndarray]:
+    """One labelled sample -> the arrays `pretrain_step` reads (panoptic targets included)."""
+    if sample.semantic is None:
+        raise UserError(f"pretraining needs labelled source frames; {sample.name!r} has none")
+    t = panoptic_targets(sample, config)
+    return {"frames": sample.frames, "k": np.asarray(sample.intrinsics, np.float32),
+            "semantic": sample.semantic, "semantic_weights": t["semantic_weights"],
+            "center": t["center"], "center_weights": t["center_weights"],
+            "offset": t["offset"], "offset_weights": t["offset_weights"]}
+
+
+def stack(examples: list[dict]) -> dict[str, np.ndarray]:
+    return {k: np.stack([e[k] for e in examples]) for k in examples[0]}
+
+
+def pretrain(config: Config, out_dir: Path, *, dataset: Any = None, variables: dict | None = None,
+             show_progress: bool = True) -> tuple[CoDEPSNet, dict]:
+    """Pretrains all modules on the source set and writes a model checkpoint into `out_dir`.
+
+    Returns (net, variables). `out_dir` then holds `model/` + `architecture.json` (loadable by
+    adapt / evaluate / predict), `config.yaml` and `pretrain_log.json` (loss per logged step).
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    dataset = dataset if dataset is not None else open_data(config.source, config.cache_dir)
+    hw = config.source.hw or dataset[0].hw
+    check_size(hw, "source")
+    net = build_net(config)
+    key = jax.random.PRNGKey(config.seed)
+    k_init, k_state = jax.random.split(key)
+    if variables is None:
+        variables = net.init(k_init, hw)
+    tx = make_optimizer(config.pretrain.lr)
+    state = create_train_state(variables, tx=tx, trainable=tuple(variables["params"]), key=k_state)
+    step = steps.make_pretrain_step(net, tx, pretrain_settings(config))
+    state = step.place_state(state)
+    rng = np.random.default_rng(config.seed)
+    bs = config.pretrain.batch_size
+    history = []
+    t0 = time.perf_counter()
+    bar = tqdm(range(config.pretrain.steps), desc="pretrain", dynamic_ncols=True,
+               disable=not show_progress)
+    order = np.zeros(0, np.int64)
+    for it in bar:
+        examples = []
+        while len(examples) < bs:
+            if len(order) == 0:  # epochs of a fresh permutation
+                order = rng.permutation(len(dataset))
+            i, order = int(order[0]), order[1:]
+            try:
+                examples.append(training_example(resize_sample(dataset[i], hw), config))
+            except BadFrameError as e:
+                log.warning("pretrain: skipping %s", e)
+        state, terms = step(state, step.shard_batch(stack(examples)))
+        if it % config.pretrain.log_every == 0 or it == config.pretrain.steps - 1:
+            terms = {k: float(v) for k, v in jax.device_get(terms).items()}
+            history.append({"step": it, **terms})
+            bar.set_postfix(loss=f"{terms['loss']:.3f}", ce=f"{terms['ce']:.3f}",
+                            pe=f"{terms['photometric']:.3f}")
+    elapsed = time.perf_counter() - t0
+    variables = jax.device_get({"params": state.params, "batch_stats": state.batch_stats})
+    save_model(out_dir, variables, architecture_of(net))
+    (out_dir / "config.yaml").write_text(dump_config(config))
+    (out_dir / "pretrain_log.json").write_text(json.dumps(
+        {"steps": config.pretrain.steps, "seconds": elapsed, "rejected": int(state.rejected),
+         "history": history}, indent=1))
+    return net, variables

@@ -1,0 +1,529 @@
+"""The jitted steps: supervised+self-supervised pretraining, one online adaptation update, prediction.
+
+Each step is a module-level pure function `(state, batch) -> (state, outputs)`; static pieces (the
+network, the optimizer, the settings) are bound with `functools.partial` at the call site and the
+result is jitted once (`make_adapt_step`, `make_pretrain_step`).
+
+Batches are dicts of arrays. Images arrive as uint8 NHWC (one host->device copy per frame) and are
+turned into [0, 1] floats on the device. Intrinsics travel as float32 [..., 4] = (fx, fy, cx, cy).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from codeps_jax import image_ops, losses, panoptic
+from codeps_jax.classes import IGNORE_LABEL, LABEL_DIVISOR, THING_IDS
+from codeps_jax.geometry import Intrinsics
+from codeps_jax.models.codeps import CoDEPSNet, pooled_features
+from codeps_jax.state import TrainState, all_finite, ema_update, select_tree, trainable_subtree
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclasses.dataclass(frozen=True)
+class JitterSettings:
+    brightness: float = 0.2
+    contrast: float = 0.2
+    saturation: float = 0.2
+    hue: float = 0.1
+
+
+@dataclasses.dataclass(frozen=True)
+class PostProcessSettings:
+    center_threshold: float = 0.1
+    nms_kernel: int = 7
+    top_k: int = 200
+
+
+@dataclasses.dataclass(frozen=True)
+class LossSettings:
+    num_scales: int = 5
+    photometric_on_normalized: bool = False
+    top_k_fraction: float = 0.2
+    on_probabilities: bool = False
+    instance_weighted: bool = True
+
+
+@dataclasses.dataclass(frozen=True)
+class AdaptSettings:
+    """Static configuration of `adapt_step` (hashable; changing it means a new compile)."""
+
+    trainable: tuple[str, ...] = ("pose_encoder", "depth_head", "pose_head", "semantic_head")
+    ema_modules: tuple[str, ...] = ("semantic_head",)
+    ema_alpha: float = 0.99
+    w_depth_recon: float = 10.0
+    w_depth_smooth: float = 0.001
+    w_semantic_source: float = 1.0
+    w_semantic_mix: float = 1.0
+    num_mixed: int = 2
+    mixing: str = "cutmix"  # cutmix | classmix | none
+    mix_rows: int = 2
+    mix_cols: int = 4
+    mix_cells: int = 2
+    motion_gate: bool = True
+    motion_factor: float = 10.0
+    jitter: JitterSettings = JitterSettings()
+    loss: LossSettings = LossSettings()
+    post: PostProcessSettings = PostProcessSettings()
+
+
+@dataclasses.dataclass(frozen=True)
+class PretrainSettings:
+    w_depth_recon: float = 10.0
+    w_depth_smooth: float = 0.001
+    w_semantic: float = 1.0
+    w_center: float = 20.0
+    w_offset: float = 0.1
+    flip: bool = True
+    jitter: JitterSettings = JitterSettings()
+    loss: LossSettings = LossSettings()
+
+
+# ------------------------------------------------------------------------------------- helpers
+
+
+def to_float(images: jax.Array) -> jax.Array:
+    """uint8 -> float32 in [0, 1] (floats pass through)."""
+    if images.dtype == jnp.uint8:
+        return images.astype(jnp.float32) / 255.0
+    return images.astype(jnp.float32)
+
+
+def to_uint8(images: jax.Array) -> jax.Array:
+    return jnp.clip(jnp.round(images * 255.0), 0, 255).astype(jnp.uint8)
+
+
+def intrinsics(k: jax.Array) -> Intrinsics:
+    """float [..., 4] (fx, fy, cx, cy) -> Intrinsics with fields of shape [...]."""
+    return Intrinsics(fx=k[..., 0], fy=k[..., 1], cx=k[..., 2], cy=k[..., 3])
+
+
+def _normalize(images: jax.Array) -> jax.Array:
+    return (images - jnp.asarray(IMAGENET_MEAN)) / jnp.asarray(IMAGENET_STD)
+
+
+def _jitter(key: jax.Array, triplets: jax.Array, s: JitterSettings) -> jax.Array:
+    """float [B, 3, H, W, 3] -> same; one set of factors per sample, shared by its frames."""
+    return image_ops.color_jitter(key, triplets, brightness=s.brightness, contrast=s.contrast,
+                                  saturation=s.saturation, hue=s.hue)
+
+
+def match_triplets(triplets: jax.Array, references: jax.Array) -> jax.Array:
+    """Histogram-matches each uint8 triplet [B, 3, H, W, 3] to a reference image [B, Hr, Wr, 3].
+
+    The three frames of a triplet are matched as one image (stacked along the height), so that
+    they all receive the same intensity mapping and stay photometrically consistent.
+    """
+    b, f, h, w, c = triplets.shape
+    stacked = triplets.reshape(b, f * h, w, c)
+    matched = jax.vmap(image_ops.match_histograms)(stacked, references)
+    return matched.reshape(b, f, h, w, c)
+
+
+def photometric_and_smoothness(frames: jax.Array, depth: jax.Array, disp: jax.Array,
+                               k: jax.Array, poses: jax.Array, key: jax.Array,
+                               s: LossSettings) -> tuple[jax.Array, jax.Array]:
+    """Per-sample photometric and smoothness losses of triplets.
+
+    Args:
+      frames: float [B, 3, H, W, 3] in [0, 1], order (t-1, t, t+1) — the un-jittered images.
+      depth, disp: float [B, H, W, 1] predicted for frame t.
+      k: float [B, 4] intrinsics; poses: float [B, 2, 4, 4] (t->t-1, t->t+1).
+    Returns:
+      (photometric [B], smoothness [B]).
+    """
+    if s.photometric_on_normalized:  # the release feeds ImageNet-normalised images to the loss
+        frames = _normalize(frames)
+    target = frames[:, 1]
+    neighbours = jnp.stack([frames[:, 0], frames[:, 2]], axis=1)
+    pe = losses.photometric_loss(target, neighbours, depth, intrinsics(k), poses, key,
+                                 num_scales=s.num_scales)
+    sm = losses.smoothness_loss(disp, target)
+    return pe, sm
+
+
+def _weighted_mean(values: jax.Array, weights: jax.Array) -> jax.Array:
+    return jnp.sum(values * weights) / jnp.maximum(jnp.sum(weights), 1e-6)
+
+
+def _encode(net, params, batch_stats, images, train):
+    return net.encode(params["encoder"], batch_stats["encoder"], images, train=train)
+
+
+def _pose_vars(tree):
+    return {"pose_encoder": tree["pose_encoder"], "pose_head": tree["pose_head"]}
+
+
+def _poses(net, params, batch_stats, triplets, train):
+    """float [B, 3, H, W, 3] -> (poses [B, 2, 4, 4], new pose batch stats)."""
+    (to_prev, to_next), stats = net.poses(_pose_vars(params), _pose_vars(batch_stats),
+                                          triplets[:, 0], triplets[:, 1], triplets[:, 2],
+                                          train=train)
+    return jnp.stack([to_prev, to_next], axis=1), stats
+
+
+def predict_panoptic(net: CoDEPSNet, params: Mapping, batch_stats: Mapping, features,
+                     post: PostProcessSettings, logits: jax.Array | None = None) -> dict:
+    """Depth, semantics, instances and their panoptic fusion from encoder features.
+
+    `logits` [B, H, W, C], when the caller already has the semantic head's output, is reused.
+
+    Returns dict: depth float [B, H, W], semantic uint8 [B, H, W], semantic_logits float
+    [B, H, W, C], center float [B, H, W], offset float [B, H, W, 2] (y, x), panoptic int32
+    [B, H, W] (class * 1000 + id).
+    """
+    _, depth = net.depth(params["depth_head"], features)
+    if logits is None:
+        logits = net.semantics(params["semantic_head"], features)
+    inst, _ = net.instances(params["instance_head"], batch_stats["instance_head"], features,
+                            train=False)
+    semantic = jnp.argmax(logits, axis=-1)
+    fuse = functools.partial(panoptic.panoptic_fusion, thing_ids=THING_IDS,
+                             label_divisor=LABEL_DIVISOR, threshold=post.center_threshold,
+                             nms_kernel=post.nms_kernel, top_k=post.top_k)
+    pan = jax.vmap(fuse)(semantic, inst["center"], inst["offset"])
+    return {
+        "depth": depth[..., 0],
+        "semantic": semantic.astype(jnp.uint8),
+        "semantic_logits": logits,
+        "center": inst["center"][..., 0],
+        "offset": inst["offset"],
+        "panoptic": pan.astype(jnp.int32),
+    }
+
+
+def predict(net: CoDEPSNet, params: Mapping, batch_stats: Mapping, images: jax.Array,
+            post: PostProcessSettings = PostProcessSettings()) -> dict:
+    """Inference of the (EMA) model on images uint8/float [B, H, W, 3]; see `predict_panoptic`.
+
+    Also returns `features` float [B, C], the pooled last-stage encoder features.
+    """
+    feats, _ = _encode(net, params, batch_stats, to_float(images), False)
+    out = predict_panoptic(net, params, batch_stats, feats, post)
+    out["features"] = pooled_features(feats)
+    return out
+
+
+def predict_pose(net: CoDEPSNet, params: Mapping, batch_stats: Mapping, cur: jax.Array,
+                 nxt: jax.Array) -> jax.Array:
+    """The transform t -> t+1, float [B, 4, 4], from frames uint8/float [B, H, W, 3]."""
+    cur, nxt = to_float(cur), to_float(nxt)
+    (_, to_next), _ = net.poses(_pose_vars(params), _pose_vars(batch_stats), cur, cur, nxt,
+                                train=False)
+    return to_next
+
+
+# ---------------------------------------------------------------------------------- adaptation
+
+
+def _mixed_images(key, *, source_t, source_sem, source_k, mix_targets, mix_target_labels,
+                  target_k, settings: AdaptSettings):
+    """Cross-domain mixing (paper Sec. III-C): returns (images float [M, Hs, Ws, 3], labels [M, Hs, Ws]).
+
+    Args:
+      source_t: uint8 [M, Hs, Ws, 3] frame t of M distinct source-replay samples.
+      source_sem: uint8 [M, Hs, Ws] their labels; source_k: float [M, 4].
+      mix_targets: float [M, Ht, Wt, 3] the target image of each mix (as fed to the network).
+      mix_target_labels: int [M, Ht, Wt] the EMA model's pseudo-labels of those images.
+      target_k: float [M, 4].
+    """
+    m, hs, ws, _ = source_t.shape
+    k_jit, k_mask = jax.random.split(key)
+    # 1. style transfer: each source image histogram-matched to its own target image.
+    styled = jax.vmap(image_ops.match_histograms)(source_t, to_uint8(mix_targets))
+    styled = _jitter(k_jit, to_float(styled)[:, None], settings.jitter)[:, 0]
+    # 2. the target image seen through the source camera (constant depth).
+    warped, warped_labels = image_ops.warp_to_camera(
+        mix_targets, mix_target_labels, intrinsics(target_k), intrinsics(source_k), (hs, ws))
+    # 3. paste: grid cells of the warped target (cut-mix) or source classes (DACS class-mix).
+    keys = jax.random.split(k_mask, m)
+    source_sem = source_sem.astype(jnp.int32)
+    if settings.mixing == "classmix":
+        # DACS: pixels of half of the source classes go onto the (warped) target image.
+        masks = jax.vmap(image_ops.classmix_mask)(keys, source_sem)
+        images = jnp.where(masks[..., None], styled, warped)
+        labels = jnp.where(masks, source_sem, warped_labels)
+    else:
+        masks = jax.vmap(lambda k: image_ops.cutmix_mask(
+            k, (hs, ws), rows=settings.mix_rows, cols=settings.mix_cols,
+            num_cells=settings.mix_cells))(keys)
+        images = jnp.where(masks[..., None], warped, styled)
+        labels = jnp.where(masks, warped_labels, source_sem)
+    return images, labels
+
+
+def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPSNet,
+               tx: optax.GradientTransformation, settings: AdaptSettings):
+    """One online update (DESIGN §2, §6): everything for one incoming frame in one call.
+
+    Args:
+      state: the TrainState.
+      batch: dict with
+        online uint8 [3, Ht, Wt, 3] (t-1, t, t+1); online_k float [4];
+        target uint8 [Nt, 3, Ht, Wt, 3]; target_k float [Nt, 4]; target_valid float [Nt] (0 marks
+          an empty slot while the target buffer is still filling);
+        source uint8 [Ns, 3, Hs, Ws, 3]; source_k float [Ns, 4]; source_semantic uint8 [Ns, Hs, Ws];
+          source_weights float [Ns, Hs, Ws] (CE pixel weights: 3 small instances, 0 void).
+    Returns:
+      (new state, outputs): outputs hold the EMA model's protocol-1 predictions of the online frame
+      *before* the update (depth [Ht, Wt], semantic, panoptic, center, offset), the pooled encoder
+      features [C] of the online frame, the loss terms, `accepted` (False: non-finite update
+      rejected), `gated` (the motion gate dropped the online frame) and `motion` (its magnitude).
+    """
+    s = settings
+    trainable = s.trainable
+    key = jax.random.fold_in(state.key, state.step)
+    k_noise, k_jit_t, k_jit_s, k_mix, k_pick = jax.random.split(key, 5)
+
+    online = to_float(batch["online"])[None]                   # [1, 3, Ht, Wt, 3]
+    target = to_float(batch["target"])                          # [Nt, 3, Ht, Wt, 3]
+    nt = target.shape[0]
+    ns = batch["source"].shape[0]
+    target_valid = batch["target_valid"].astype(jnp.float32)
+    if ns:
+        source_hm = match_triplets(batch["source"], jnp.broadcast_to(
+            batch["online"][1], (ns,) + batch["online"].shape[1:]))
+        source = to_float(source_hm)                            # photometric targets
+    else:  # "online image only" / "target replay" baselines: no source replay at all
+        source = jnp.zeros((0,) + batch["source"].shape[1:], jnp.float32)
+
+    # Network inputs: online as is, replay colour-jittered.
+    group_t = jnp.concatenate([online, _jitter(k_jit_t, target, s.jitter)], axis=0)
+    group_s = _jitter(k_jit_s, source, s.jitter) if ns else source
+    frames_t = jnp.concatenate([online, target], axis=0)      # un-jittered, for the losses
+    k_t = jnp.concatenate([batch["online_k"][None], batch["target_k"]], axis=0)
+
+    # The frozen encoder sees frame t of every sample once; student and EMA model share it.
+    p0, stats0 = state.params, state.batch_stats
+    feats_t0, _ = _encode(net, p0, stats0, group_t[:, 1], False)
+    feats_t0 = jax.tree.map(jax.lax.stop_gradient, feats_t0)
+
+    # EMA predictions before the update: protocol 1 on the online frame, and pseudo-labels.
+    ema = state.ema_params
+    n_ema = min(2, 1 + nt)
+    ema_logits = net.semantics(ema["semantic_head"], jax.tree.map(lambda f: f[:n_ema], feats_t0))
+    pseudo = jnp.argmax(ema_logits, axis=-1)                   # [n_ema, Ht, Wt]
+    preds = predict_panoptic(net, ema, stats0, jax.tree.map(lambda f: f[:1], feats_t0), s.post,
+                             logits=ema_logits[:1])
+
+    # Mixed images (source camera): mix 0 targets the online frame, mix 1 a target-replay frame
+    # (the online frame while the target buffer is still empty).
+    m = min(s.num_mixed, ns) if s.mixing != "none" else 0
+    if m:
+        idx = jnp.array([0] + [1] * (m - 1)) if n_ema > 1 else jnp.zeros((m,), jnp.int32)
+        use_replay = (idx == 1) & (target_valid[0] > 0 if nt else False)
+        idx = jnp.where(use_replay, idx, 0)
+        mix_targets = group_t[idx, 1]
+        mix_labels = pseudo[idx]
+        mixed, mixed_labels = _mixed_images(
+            k_mix, source_t=batch["source"][:m, 1], source_sem=batch["source_semantic"][:m],
+            source_k=batch["source_k"][:m], mix_targets=mix_targets,
+            mix_target_labels=mix_labels, target_k=k_t[idx], settings=s)
+        group_sem = jnp.concatenate([group_s[:, 1], mixed], axis=0)
+    else:
+        group_sem = group_s[:, 1]
+    feats_s0 = None
+    if ns:
+        feats_s0, _ = _encode(net, p0, stats0, group_sem, False)
+        feats_s0 = jax.tree.map(jax.lax.stop_gradient, feats_s0)
+
+    # Motion gate bookkeeping (the window holds magnitudes of past non-gated online frames).
+    window_full = state.motion_count >= state.motion_window.shape[0]
+    window_mean = jnp.mean(state.motion_window)
+
+    def loss_fn(tp):
+        p = {**p0, **tp}
+        stats = dict(stats0)
+        if "encoder" in trainable:  # GUDA-style variant: the shared encoder learns from depth
+            feats_t, st = _encode(net, p, stats, group_t[:, 1], True)
+            stats["encoder"] = st
+            feats_s = _encode(net, p, stats, group_sem, True)[0] if ns else None
+        else:
+            feats_t, feats_s = feats_t0, feats_s0
+        train_pose = "pose_encoder" in trainable
+        poses_t, st = _poses(net, p, stats, group_t, train_pose)
+        if train_pose:
+            stats.update(st)
+        disp_t, depth_t = net.depth(p["depth_head"], feats_t)
+        kn_t, kn_s = jax.random.split(k_noise)
+        pe_t, sm_t = photometric_and_smoothness(frames_t, depth_t, disp_t, k_t, poses_t, kn_t,
+                                                s.loss)
+        pe_s = sm_s = jnp.zeros((0,))
+        if ns:
+            poses_s, st = _poses(net, p, stats, group_s, train_pose)
+            if train_pose:
+                stats.update(st)
+            feats_src = jax.tree.map(lambda f: f[:ns], feats_s)
+            disp_s, depth_s = net.depth(p["depth_head"], feats_src)
+            pe_s, sm_s = photometric_and_smoothness(source, depth_s, disp_s, batch["source_k"],
+                                                    poses_s, kn_s, s.loss)
+
+        magnitude = jax.lax.stop_gradient(jnp.mean(jnp.linalg.norm(poses_t[0, :, :3, 3], axis=-1)))
+        gated = s.motion_gate & window_full & (window_mean > s.motion_factor * magnitude)
+        w = jnp.concatenate([jnp.where(gated, 0.0, 1.0)[None], target_valid, jnp.ones((ns,))])
+        pe = _weighted_mean(jnp.concatenate([pe_t, pe_s]), w)
+        sm = _weighted_mean(jnp.concatenate([sm_t, sm_s]), w)
+
+        bce = functools.partial(losses.bootstrapped_cross_entropy,
+                                top_k_fraction=s.loss.top_k_fraction,
+                                on_probabilities=s.loss.on_probabilities)
+        ce_source = ce_mix = jnp.zeros(())
+        if ns:
+            logits = net.semantics(p["semantic_head"], feats_s)
+            ce_source = bce(logits[:ns], batch["source_semantic"].astype(jnp.int32),
+                            batch["source_weights"])
+        if m:
+            ce_mix = bce(logits[ns:], mixed_labels.astype(jnp.int32),
+                         jnp.ones(mixed_labels.shape, jnp.float32))
+        total = (s.w_depth_recon * pe + s.w_depth_smooth * sm
+                 + s.w_semantic_source * ce_source + s.w_semantic_mix * ce_mix)
+        terms = {"loss": total, "photometric": pe, "smoothness": sm, "ce_source": ce_source,
+                 "ce_mix": ce_mix}
+        return total, (terms, {k: stats[k] for k in stats if k in trainable}, magnitude, gated)
+
+    tp = trainable_subtree(p0, trainable)
+    grads, (terms, new_stats, magnitude, gated) = jax.grad(loss_fn, has_aux=True)(tp)
+    accepted = all_finite(terms["loss"], grads)
+    updates, opt_state = tx.update(grads, state.opt_state, tp)
+    new_params = {**p0, **optax.apply_updates(tp, updates)}
+    new_batch_stats = {**stats0, **new_stats}
+    new_ema = ema_update(ema, new_params, alpha=s.ema_alpha, modules=s.ema_modules)
+
+    add = accepted & ~gated & jnp.isfinite(magnitude)
+    slot = state.motion_count % state.motion_window.shape[0]
+    window = jnp.where(add, state.motion_window.at[slot].set(magnitude), state.motion_window)
+    new_state = state.replace(
+        step=state.step + 1,
+        params=select_tree(accepted, new_params, p0),
+        ema_params=select_tree(accepted, new_ema, ema),
+        batch_stats=select_tree(accepted, new_batch_stats, stats0),
+        opt_state=select_tree(accepted, opt_state, state.opt_state),
+        motion_window=window,
+        motion_count=state.motion_count + add.astype(jnp.int32),
+        rejected=state.rejected + (~accepted).astype(jnp.int32),
+    )
+    outputs = {k: v[0] for k, v in preds.items() if k != "semantic_logits"}
+    outputs.update(features=pooled_features(feats_t0)[0], accepted=accepted, gated=gated,
+                   motion=magnitude, **terms)
+    return new_state, outputs
+
+
+def make_adapt_step(net: CoDEPSNet, tx: optax.GradientTransformation, settings: AdaptSettings):
+    """`adapt_step` with its static pieces bound, jitted once, the state donated."""
+    return jax.jit(functools.partial(adapt_step, net=net, tx=tx, settings=settings),
+                   donate_argnums=(0,))
+
+
+# --------------------------------------------------------------------------------- pretraining
+
+
+def pretrain_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPSNet,
+                  tx: optax.GradientTransformation, settings: PretrainSettings):
+    """One supervised panoptic + self-supervised depth update on source triplets.
+
+    Args:
+      batch: dict with frames uint8 [B, 3, H, W, 3]; k float [B, 4]; semantic uint8 [B, H, W];
+        semantic_weights, center_weights, offset_weights float [B, H, W]; center float
+        [B, H, W, 1]; offset float [B, H, W, 2] (y, x).
+    Returns:
+      (new state, loss terms); every module is trained, BatchNorm in training mode.
+    """
+    s = settings
+    key = jax.random.fold_in(state.key, state.step)
+    k_flip, k_jit, k_noise = jax.random.split(key, 3)
+    frames = to_float(batch["frames"])
+    b, _, h, w, _ = frames.shape
+    k = batch["k"]
+    sem = batch["semantic"].astype(jnp.int32)
+    sem_w, center, center_w = batch["semantic_weights"], batch["center"], batch["center_weights"]
+    offset, offset_w = batch["offset"], batch["offset_weights"]
+    if s.flip:  # each sample mirrored with probability 1/2, annotations and camera with it
+        flip = jax.random.bernoulli(k_flip, 0.5, (b,))
+        f = image_ops.flip_horizontal(frames, maps=(center,), labels=(sem, sem_w, center_w, offset_w),
+                                      offsets=offset, intrinsics=intrinsics(k))
+        pick = lambda fa, a: jnp.where(flip.reshape((b,) + (1,) * (a.ndim - 1)), fa, a)
+        frames = pick(f.images, frames)
+        (center,) = (pick(f.maps[0], center),)
+        sem, sem_w, center_w, offset_w = (pick(x, y) for x, y in
+                                          zip(f.labels, (sem, sem_w, center_w, offset_w)))
+        offset = pick(f.offsets, offset)
+        k = k.at[:, 2].set(jnp.where(flip, f.intrinsics.cx, k[:, 2]))
+    inputs = _jitter(k_jit, frames, s.jitter)
+
+    def loss_fn(params):
+        stats = dict(state.batch_stats)
+        feats, stats["encoder"] = _encode(net, params, stats, inputs[:, 1], True)
+        disp, depth = net.depth(params["depth_head"], feats)
+        poses, st = _poses(net, params, stats, inputs, True)
+        stats.update(st)
+        pe, sm = photometric_and_smoothness(frames, depth, disp, k, poses, k_noise, s.loss)
+        logits = net.semantics(params["semantic_head"], feats)
+        ce = losses.bootstrapped_cross_entropy(logits, sem, sem_w,
+                                               top_k_fraction=s.loss.top_k_fraction,
+                                               on_probabilities=s.loss.on_probabilities)
+        inst, stats["instance_head"] = net.instances(params["instance_head"],
+                                                     stats["instance_head"], feats, train=True)
+        lc = losses.center_loss(inst["center"], center, center_w, weighted=s.loss.instance_weighted)
+        lo = losses.offset_loss(inst["offset"], offset, offset_w, weighted=s.loss.instance_weighted)
+        pe, sm = jnp.mean(pe), jnp.mean(sm)
+        total = (s.w_depth_recon * pe + s.w_depth_smooth * sm + s.w_semantic * ce
+                 + s.w_center * lc + s.w_offset * lo)
+        terms = {"loss": total, "photometric": pe, "smoothness": sm, "ce": ce, "center": lc,
+                 "offset": lo}
+        return total, (terms, stats)
+
+    grads, (terms, new_stats) = jax.grad(loss_fn, has_aux=True)(state.params)
+    accepted = all_finite(terms["loss"], grads)
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    new_params = optax.apply_updates(state.params, updates)
+    new_state = state.replace(
+        step=state.step + 1,
+        params=select_tree(accepted, new_params, state.params),
+        ema_params=select_tree(accepted, new_params, state.ema_params),
+        batch_stats=select_tree(accepted, new_stats, state.batch_stats),
+        opt_state=select_tree(accepted, opt_state, state.opt_state),
+        rejected=state.rejected + (~accepted).astype(jnp.int32),
+    )
+    terms = dict(terms, accepted=accepted)
+    return new_state, terms
+
+
+def make_pretrain_step(net: CoDEPSNet, tx: optax.GradientTransformation,
+                       settings: PretrainSettings, devices: list | None = None):
+    """The pretraining step, data-parallel over `devices` (default: all).
+
+    The batch is sharded along its first axis over a 1-D mesh ("data"), the state replicated;
+    XLA's SPMD partitioner inserts the gradient all-reduce (and synchronises BatchNorm statistics,
+    which are computed over the global batch), so the result equals the single-device step.
+    Returns (step_fn, shard_batch) where shard_batch places a host batch on the mesh.
+    """
+    devices = list(devices or jax.devices())
+    mesh = Mesh(np.array(devices), ("data",))
+    replicated = NamedSharding(mesh, PartitionSpec())
+    data = NamedSharding(mesh, PartitionSpec("data"))
+    step = jax.jit(functools.partial(pretrain_step, net=net, tx=tx, settings=settings),
+                   in_shardings=(replicated, data), out_shardings=(replicated, replicated),
+                   donate_argnums=(0,))
+
+    def shard_batch(batch: Mapping[str, Any]) -> dict:
+        b = next(iter(batch.values())).shape[0]
+        if b % len(devices):
+            raise ValueError(f"batch size {b} is not divisible by the {len(devices)} devices")
+        return jax.device_put(dict(batch), data)
+
+    def place_state(state: TrainState) -> TrainState:
+        return jax.device_put(state, replicated)
+
+    step.shard_batch = shard_batch  # type: ignore[attr-defined]
+    step.place_state = place_state  # type: ignore[attr-defined]
+    return step
