@@ -23,7 +23,7 @@ import numpy as np
 
 from codeps_jax.classes import NUM_CLASSES
 from codeps_jax.data.labels import map_cityscapes, map_instances, map_semkitti
-from codeps_jax.data.sample import Sample
+from codeps_jax.data.sample import Sample, rescale_intrinsics, resize_image, resize_labels
 from codeps_jax.errors import BadFrameError, UserError
 
 __all__ = [
@@ -78,36 +78,6 @@ def read_png16(path: str, *, dtypes=(np.uint8, np.uint16)) -> np.ndarray:
         raise BadFrameError(f"{path}: expected {[np.dtype(d).name for d in dtypes]}, "
                             f"got {img.dtype}")
     return img
-
-
-def resize_image(img: np.ndarray, hw) -> np.ndarray:
-    """uint8 [H, W, 3] -> [h, w, 3]: INTER_AREA when shrinking, INTER_LINEAR when enlarging."""
-    if hw is None or tuple(img.shape[:2]) == tuple(hw):
-        return img
-    h, w = hw
-    shrink = h * w < img.shape[0] * img.shape[1]
-    return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
-
-
-def resize_labels(labels: np.ndarray, hw) -> np.ndarray:
-    """Nearest-neighbour resize at pixel centres (any dtype): labels, instance ids, sparse depth."""
-    if hw is None or tuple(labels.shape[:2]) == tuple(hw):
-        return labels
-    h, w = hw
-    rows = np.minimum(((np.arange(h) + 0.5) * labels.shape[0] / h).astype(np.int64),
-                      labels.shape[0] - 1)
-    cols = np.minimum(((np.arange(w) + 0.5) * labels.shape[1] / w).astype(np.int64),
-                      labels.shape[1] - 1)
-    return np.ascontiguousarray(labels[rows][:, cols])
-
-
-def rescale_intrinsics(k, old_hw, new_hw) -> tuple[float, float, float, float]:
-    """(fx, fy, cx, cy) at ``old_hw`` -> at ``new_hw`` (fx' = fx W'/W, cx' = cx W'/W; y with H)."""
-    fx, fy, cx, cy = (float(v) for v in k)
-    if new_hw is None:
-        return fx, fy, cx, cy
-    sy, sx = new_hw[0] / old_hw[0], new_hw[1] / old_hw[1]
-    return fx * sx, fy * sy, cx * sx, cy * sy
 
 
 def _check_hw(hw):

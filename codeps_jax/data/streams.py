@@ -14,7 +14,8 @@ from collections import OrderedDict
 import cv2
 import numpy as np
 
-from codeps_jax.data.loaders import read_image, rescale_intrinsics, resize_image
+from codeps_jax.data.loaders import read_image
+from codeps_jax.data.sample import rescale_intrinsics, resize_image
 from codeps_jax.data.sample import Sample
 from codeps_jax.errors import BadFrameError, UserError
 

@@ -1,0 +1,312 @@
+"""The `codeps-jax` command line: demo, render, pretrain, adapt, evaluate, predict, convert.
+
+User errors (a missing file, an unknown config key, a bad value) print one line and exit with 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import os
+import sys
+from pathlib import Path
+from typing import Sequence
+
+from codeps_jax.errors import UserError
+
+log = logging.getLogger("codeps_jax")
+
+EXAMPLES = {
+    "demo": "codeps-jax demo --out runs/demo          # render, pretrain, adapt; table + pictures",
+    "render": "codeps-jax render --domain target --frames 60 --size 64,224 --layout kitti360 --out data/synth",
+    "pretrain": "codeps-jax pretrain --config configs/synthetic_tiny.yaml --out runs/pretrained",
+    "adapt": ("codeps-jax adapt --config configs/synthetic_tiny.yaml --checkpoint runs/pretrained "
+              "--out runs/adapt\n  codeps-jax adapt --config configs/synthetic_tiny.yaml --checkpoint "
+              "runs/pretrained --out runs/mycam --stream frames/ --intrinsics 718,718,607,185"),
+    "evaluate": "codeps-jax evaluate --config configs/synthetic_tiny.yaml --checkpoint runs/adapt/adapted --out runs/eval",
+    "predict": "codeps-jax predict --checkpoint runs/pretrained --image frame.png --next-image frame2.png --out runs/pred",
+    "convert": "codeps-jax convert cityscapes_pretrain.pth runs/official",
+}
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2 (argparse's default prints the usage too)
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _pair(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected H,W (two integers), got {text!r}") from None
+    if h <= 0 or w <= 0:
+        raise argparse.ArgumentTypeError(f"sizes must be positive, got {text!r}")
+    return h, w
+
+
+def _intrinsics(text: str) -> tuple[float, float, float, float]:
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected FX,FY,CX,CY (four numbers), got {text!r}") from None
+    if len(vals) != 4:
+        raise argparse.ArgumentTypeError(f"expected FX,FY,CX,CY (four numbers), got {text!r}")
+    import math
+    if not all(math.isfinite(v) for v in vals) or vals[0] <= 0 or vals[1] <= 0:
+        raise argparse.ArgumentTypeError(f"invalid intrinsics {text!r}: fx, fy must be > 0, all finite")
+    return vals  # type: ignore[return-value]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="codeps-jax", description=__doc__.splitlines()[0],
+                     formatter_class=argparse.RawDescriptionHelpFormatter,
+                     epilog="examples:\n  " + "\n  ".join(EXAMPLES[k] for k in ("demo", "adapt")))
+    parser.add_argument("--verbose", "-v", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    def add(name, help_text):
+        p = sub.add_parser(name, help=help_text, description=help_text,
+                           epilog=f"example:\n  {EXAMPLES[name]}",
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+        return p
+
+    def config_args(p, required=True):
+        p.add_argument("--config", required=required, help="YAML config (see configs/)")
+        p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                       help="dotted override, e.g. --set adapt.ema.alpha=0.9 (repeatable)")
+
+    p = add("demo", "The main job on the embedded synthetic world: render, pretrain, adapt, report.")
+    p.add_argument("--out", default="runs/demo", help="report directory (default runs/demo)")
+    p.add_argument("--cache", default=None,
+                   help="cache for rendered frames and the pretrained model (default ~/.cache/codeps_jax)")
+    p.add_argument("--full", action="store_true", help="also run the paper's ablations")
+    p.add_argument("--config", default=None, help="demo config (default: the packaged synthetic_demo.yaml)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+
+    p = add("render", "Render synthetic domains to disk in a dataset layout.")
+    p.add_argument("--domain", default="source", help="source | target | dusk")
+    p.add_argument("--frames", type=int, default=30, help="number of frames")
+    p.add_argument("--size", type=_pair, default=(64, 128), help="H,W")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--layout", default="cityscapes", help="cityscapes | kitti360 | semkitti_dvps")
+    p.add_argument("--split", default="train", help="split name for layouts that have one")
+    p.add_argument("--out", required=True, help="dataset root to write")
+
+    p = add("pretrain", "Pretrain on the labelled source domain; OUT becomes a model checkpoint.")
+    config_args(p)
+    p.add_argument("--out", required=True)
+
+    p = add("adapt", "Online continual adaptation to the target stream; protocols 1-3.")
+    config_args(p)
+    p.add_argument("--checkpoint", required=True, help="model checkpoint (pretrain --out, convert)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in OUT")
+    p.add_argument("--max-frames", type=int, default=None, help="use only the first N frames")
+    p.add_argument("--stream", default=None, help="image folder or video file instead of the config's target")
+    p.add_argument("--intrinsics", type=_intrinsics, default=None,
+                   help="FX,FY,CX,CY in pixels of the original stream images")
+    p.add_argument("--method", default=None, help="name in metrics.json (default: config 'method')")
+
+    p = add("evaluate", "Evaluate a checkpoint (frozen) on the target stream and the source val split.")
+    config_args(p)
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--out", required=True)
+
+    p = add("predict", "Depth, semantics, instances, panoptic (and pose) for images or a video.")
+    p.add_argument("--checkpoint", required=True)
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--image")
+    src.add_argument("--folder")
+    src.add_argument("--video")
+    p.add_argument("--next-image", default=None, help="the next frame, for pose_next (with --image)")
+    p.add_argument("--intrinsics", type=_intrinsics, default=None,
+                   help="FX,FY,CX,CY (recorded in the outputs; the networks do not need them)")
+    p.add_argument("--size", type=_pair, default=None, help="resize to H,W before feeding")
+    p.add_argument("--out", required=True)
+
+    p = add("convert", "Convert the official PyTorch checkpoint (cityscapes_pretrain.pth) to JAX.")
+    p.add_argument("src", help="the .pth file")
+    p.add_argument("out", help="output checkpoint directory")
+    return parser
+
+
+def _writable(path: str) -> Path:
+    out = Path(path)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write_test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise UserError(f"output directory {str(out)!r} is not writable: {e.strerror or e}") from None
+    return out
+
+
+def _load_config(args):
+    from codeps_jax.config import load_config
+
+    return load_config(args.config, args.overrides)
+
+
+def _load_checkpoint(path: str, config=None):
+    from codeps_jax.checkpoint import load_model
+    from codeps_jax.errors import CheckpointError
+
+    net, variables = load_model(Path(path))
+    if config is not None:
+        m = config.model
+        want = (m.encoder_depth, m.pose_encoder_depth, m.num_classes)
+        have = (net.encoder_depth, net.pose_encoder_depth, net.num_classes)
+        if want != have:
+            raise CheckpointError(
+                f"checkpoint {path!r} has encoder_depth/pose_encoder_depth/num_classes {have}, "
+                f"the config asks for {want}")
+    return net, variables
+
+
+def cmd_pretrain(args) -> int:
+    from codeps_jax.pretrain import pretrain
+
+    config = _load_config(args)
+    out = _writable(args.out)
+    pretrain(config, out)
+    print(f"pretrained model written to {out}")
+    return 0
+
+
+def cmd_adapt(args) -> int:
+    from codeps_jax import online, report
+
+    config = _load_config(args)
+    if args.stream is not None:
+        if args.intrinsics is None and config.target.intrinsics is None:
+            raise UserError("--stream needs --intrinsics FX,FY,CX,CY (or target.intrinsics in the config)")
+        if not Path(args.stream).exists():
+            raise UserError(f"stream {args.stream!r} does not exist")
+        target = dataclasses.replace(config.target, intrinsics=args.intrinsics or config.target.intrinsics)
+        config = dataclasses.replace(config, target=target)
+    if args.max_frames is not None and args.max_frames < 2:
+        raise UserError(f"--max-frames must be at least 2, got {args.max_frames}")
+    out = _writable(args.out)
+    net, variables = _load_checkpoint(args.checkpoint, config)
+    metrics = online.adapt(config, net, variables, out, resume=args.resume,
+                           max_frames=args.max_frames, stream=args.stream, method=args.method)
+    print(report.format_table({metrics["method"]: metrics}))
+    print(f"results in {out}")
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from codeps_jax import online, report
+
+    config = _load_config(args)
+    out = _writable(args.out)
+    net, variables = _load_checkpoint(args.checkpoint, config)
+    params, stats = variables["params"], variables["batch_stats"]
+    skipped: list[str] = []
+    target = online.open_data(config.target, config.cache_dir)
+    hw = config.target.hw or online._first_hw(target)
+    online.check_size(hw, "target")
+    p2 = online.evaluate(net, params, stats, online._Resized(target, hw), config,
+                         desc="evaluate: target", skipped=skipped)
+    p3 = None
+    if config.source_val.kind:
+        val = online.open_data(config.source_val, config.cache_dir)
+        hw_v = config.source_val.hw or online._first_hw(val)
+        n = len(val) if config.eval.max_frames is None else min(len(val), config.eval.max_frames)
+        p3 = online.evaluate(net, params, stats, online._Resized(val, hw_v), config,
+                             indices=range(n), desc="evaluate: source val")
+    metrics = {"method": "evaluate", "checkpoint": str(args.checkpoint), "frames": len(target),
+               "skipped_frames": len(skipped), "protocol_1": None, "protocol_2": p2,
+               "protocol_3": p3}
+    report.write_metrics(out / "metrics.json", metrics)
+    report.write_table(out / "table.md", {"evaluate": metrics})
+    print(report.format_table({"evaluate": metrics}))
+    return 0
+
+
+def cmd_predict(args) -> int:
+    from codeps_jax.predict import predict_files
+
+    out = _writable(args.out)
+    if args.next_image and not args.image:
+        raise UserError("--next-image goes with --image")
+    n = predict_files(Path(args.checkpoint), out, image=args.image, folder=args.folder,
+                      video=args.video, next_image=args.next_image, size=args.size,
+                      intrinsics=args.intrinsics)
+    print(f"wrote predictions for {n} frames to {out}")
+    return 0
+
+
+def cmd_convert(args) -> int:
+    from codeps_jax.convert import convert_checkpoint
+
+    if not Path(args.src).is_file():
+        raise UserError(f"checkpoint file {args.src!r} does not exist")
+    out = _writable(args.out)
+    arch = convert_checkpoint(args.src, out)
+    print(f"converted {args.src} -> {out}: {arch}")
+    return 0
+
+
+def cmd_render(args) -> int:
+    from codeps_jax.data.render import render_to_layout
+
+    if args.frames < 3:
+        raise UserError(f"--frames must be at least 3 (a triplet), got {args.frames}")
+    out = _writable(args.out)
+    render_to_layout(args.domain, args.frames, args.size, args.seed, args.layout, out,
+                     split=args.split)
+    print(f"rendered {args.frames} {args.domain} frames to {out} ({args.layout} layout)")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from codeps_jax.demo import run_demo
+
+    cache = Path(args.cache) if args.cache else default_cache()
+    run_demo(out=_writable(args.out), cache=_writable(str(cache)), full=args.full,
+             config_path=args.config, overrides=args.overrides)
+    return 0
+
+
+COMMANDS = {"demo": cmd_demo, "render": cmd_render, "pretrain": cmd_pretrain, "adapt": cmd_adapt,
+            "evaluate": cmd_evaluate, "predict": cmd_predict, "convert": cmd_convert}
+
+
+def default_cache() -> Path:
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "codeps_jax"
+
+
+def enable_compilation_cache(cache: Path) -> None:
+    """Persists XLA executables across runs (a warm demo or a resumed run does not recompile).
+
+    JAX_COMPILATION_CACHE_DIR, when set, wins.
+    """
+    import jax
+
+    if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        jax.config.update("jax_compilation_cache_dir", str(cache / "xla"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    enable_compilation_cache(Path(args.cache) if getattr(args, "cache", None) else default_cache())
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(levelname)s %(message)s", stream=sys.stderr)
+    for noisy in ("absl", "jax", "orbax", "tensorflow"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+    try:
+        return COMMANDS[args.command](args)
+    except UserError as e:
+        print(f"codeps-jax {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"codeps-jax {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
