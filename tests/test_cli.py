@@ -1,0 +1,164 @@
+"""The real CLI in subprocesses: pretrain -> adapt -> evaluate -> predict on the tiny synthetic config,
+and every subcommand's bad-input paths (exit code 2, one line naming the problem)."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY = str(ROOT / "configs" / "synthetic_tiny.yaml")
+
+
+def cli(*args, cwd=None, timeout=1500):
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.run([sys.executable, "-m", "codeps_jax.cli", *map(str, args)], cwd=cwd,
+                          env=env, capture_output=True, text=True, timeout=timeout)
+
+
+def ok(proc):
+    assert proc.returncode == 0, f"exit {proc.returncode}\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}"
+    return proc
+
+
+def user_error(proc, *needles):
+    assert proc.returncode == 2, f"exit {proc.returncode}\n{proc.stderr[-3000:]}"
+    lines = [l for l in proc.stderr.strip().splitlines() if l.strip()]
+    assert "Traceback" not in proc.stderr, proc.stderr
+    message = lines[-1]
+    for needle in needles:
+        assert needle in message, f"{needle!r} not in {message!r}"
+    return message
+
+
+@pytest.fixture(scope="module")
+def pretrained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cli")
+    cache = root / "cache"
+    ok(cli("pretrain", "--config", TINY, "--set", f"cache_dir={cache}", "--set", "pretrain.steps=3",
+           "--out", root / "pretrained"))
+    return root, cache
+
+
+def _finite_or_none(v):
+    return v is None or (isinstance(v, (int, float)) and math.isfinite(v))
+
+
+@pytest.mark.slow
+def test_pretrain_adapt_evaluate_predict(pretrained):
+    root, cache = pretrained
+    ckpt = root / "pretrained"
+    assert (ckpt / "architecture.json").is_file() and (ckpt / "pretrain_log.json").is_file()
+    out = root / "adapt"
+    proc = ok(cli("adapt", "--config", TINY, "--set", f"cache_dir={cache}", "--checkpoint", ckpt,
+                  "--out", out, "--max-frames", 10))
+    assert "P1 mIoU" in proc.stdout
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["method"] == "codeps" and metrics["frames"] == 10
+    assert metrics["skipped_frames"] == 0
+    for protocol in ("protocol_1", "protocol_2", "protocol_3"):
+        p = metrics[protocol]
+        for key in ("miou", "pq", "sq", "rq"):
+            assert p[key] is not None and 0.0 <= p[key] <= 100.0, (protocol, key, p[key])
+        for key in ("rmse", "abs_rel", "sq_rel", "rmse_log", "a1", "a2", "a3"):
+            assert _finite_or_none(p[key]), (protocol, key)
+        assert set(p["class_iou"]) >= {"road", "car", "sky"}
+    assert 0 <= metrics["protocol_1"]["a1"] <= 1 and metrics["protocol_1"]["abs_rel"] >= 0
+    curve = [json.loads(l) for l in (out / "curve.jsonl").read_text().splitlines()]
+    assert [c["frame"] for c in curve] == list(range(7))
+    assert (out / "table.md").read_text().count("|") > 10
+    for png in ("curve.png", "before_after.png"):
+        assert (out / png).stat().st_size > 1000
+    assert list((out / "tensorboard").glob("events.out.tfevents.*"))
+    assert (out / "adapted" / "architecture.json").is_file()
+
+    ev = root / "eval"
+    ok(cli("evaluate", "--config", TINY, "--set", f"cache_dir={cache}", "--checkpoint",
+           out / "adapted", "--out", ev))
+    emetrics = json.loads((ev / "metrics.json").read_text())
+    assert 0 <= emetrics["protocol_2"]["miou"] <= 100 and 0 <= emetrics["protocol_3"]["miou"] <= 100
+
+    # predict on two frames of the synthetic world written as PNGs (an odd size: padded inside)
+    from codeps_jax.data.synthetic import render_sequence
+    import cv2
+    seq = render_sequence("target", 3, (40, 100), seed=3)
+    for i in range(2):
+        cv2.imwrite(str(root / f"f{i}.png"), cv2.cvtColor(seq["rgb"][i], cv2.COLOR_RGB2BGR))
+    pred = root / "pred"
+    ok(cli("predict", "--checkpoint", ckpt, "--image", root / "f0.png", "--next-image",
+           root / "f1.png", "--out", pred))
+    z = np.load(pred / "f0.npz")
+    assert z["depth"].shape == (40, 100) and z["depth"].dtype == np.float32
+    assert z["semantic_logits"].shape == (40, 100, 14)
+    assert z["semantic"].dtype == np.uint8 and z["semantic"].max() < 14
+    assert z["center"].shape == (40, 100) and z["offset"].shape == (40, 100, 2)
+    assert z["panoptic"].dtype == np.int32
+    assert z["pose_next"].shape == (4, 4)
+    np.testing.assert_allclose(z["pose_next"][3], [0, 0, 0, 1], atol=1e-6)
+    assert np.all(z["depth"] >= 0.1) and np.all(z["depth"] <= 100.0)
+    assert (pred / "f0_depth.png").is_file() and (pred / "f0_panoptic.png").is_file()
+    assert not (pred / "f1.npz").exists()  # the next image only serves the pose
+    # a folder: every frame gets outputs, all but the last a pose
+    pf = root / "pred_folder"
+    ok(cli("predict", "--checkpoint", ckpt, "--folder", root, "--size", "32,96", "--out", pf))
+    assert sorted(p.name for p in pf.glob("*.npz")) == ["f0.npz", "f1.npz"]
+    assert "pose_next" in np.load(pf / "f0.npz") and "pose_next" not in np.load(pf / "f1.npz")
+    assert np.load(pf / "f0.npz")["depth"].shape == (32, 96)
+
+
+def test_bad_inputs_exit_2_with_one_line(tmp_path, pretrained):
+    root, cache = pretrained
+    ckpt = root / "pretrained"
+    user_error(cli("pretrain", "--config", tmp_path / "missing.yaml", "--out", tmp_path / "o"),
+               "missing.yaml", "does not exist")
+    user_error(cli("pretrain", "--config", TINY, "--set", "adapt.bogus=1", "--out", tmp_path / "o"),
+               "adapt.bogus")
+    user_error(cli("pretrain", "--config", TINY, "--set", "model.encoder_depth=7",
+                   "--out", tmp_path / "o"), "model.encoder_depth")
+    user_error(cli("adapt", "--config", TINY, "--checkpoint", tmp_path / "nockpt",
+                   "--out", tmp_path / "o"), "nockpt")
+    user_error(cli("adapt", "--config", TINY, "--set", "model.encoder_depth=34", "--checkpoint",
+                   ckpt, "--out", tmp_path / "o"), "encoder_depth")
+    user_error(cli("adapt", "--config", TINY, "--checkpoint", ckpt, "--out", tmp_path / "o",
+                   "--stream", tmp_path), "--intrinsics")
+    user_error(cli("adapt", "--config", TINY, "--checkpoint", ckpt, "--out", tmp_path / "o",
+                   "--stream", tmp_path, "--intrinsics", "0,1,2,3"), "intrinsics")
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    user_error(cli("adapt", "--config", TINY, "--checkpoint", ckpt, "--out", blocker / "sub"),
+               "not writable")
+    user_error(cli("evaluate", "--config", TINY, "--checkpoint", tmp_path, "--out", tmp_path / "e"),
+               str(tmp_path))
+    user_error(cli("predict", "--checkpoint", ckpt, "--image", tmp_path / "nope.png",
+                   "--out", tmp_path / "p"), "nope.png")
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"not a png")
+    user_error(cli("predict", "--checkpoint", ckpt, "--image", bad, "--out", tmp_path / "p"),
+               "bad.png")
+    user_error(cli("predict", "--checkpoint", ckpt, "--image", bad, "--size", "0,3",
+                   "--out", tmp_path / "p"), "--size")
+    user_error(cli("convert", tmp_path / "nope.pth", tmp_path / "c"), "nope.pth")
+    user_error(cli("render", "--domain", "mars", "--out", tmp_path / "r"), "mars")
+    user_error(cli("render", "--layout", "coco", "--out", tmp_path / "r"), "coco")
+    user_error(cli("demo", "--config", tmp_path / "none.yaml", "--out", tmp_path / "d"), "none.yaml")
+
+
+def test_help_has_examples():
+    proc = ok(cli("--help"))
+    assert "codeps-jax demo" in proc.stdout
+    for command in ("demo", "render", "pretrain", "adapt", "evaluate", "predict", "convert"):
+        proc = ok(cli(command, "--help"))
+        assert "example" in proc.stdout and f"codeps-jax {command}" in proc.stdout
+
+
+def test_render_writes_a_loadable_layout(tmp_path):
+    ok(cli("render", "--domain", "target", "--frames", 4, "--size", "32,96", "--layout",
+           "kitti360", "--out", tmp_path / "k"))
+    from codeps_jax.data.datasets import open_dataset
+    ds = open_dataset("kitti360", root=str(tmp_path / "k"))
+    assert len(ds) == 2 and ds[0].frames.shape == (3, 32, 96, 3)

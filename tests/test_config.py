@@ -1,0 +1,76 @@
+"""Config loading: every shipped YAML loads, unknown keys and bad types name the key, overrides work."""
+
+from pathlib import Path
+
+import pytest
+
+from codeps_jax.config import Config, ConfigError, dump_config, from_dict, load_config
+from codeps_jax.demo import packaged_config
+
+CONFIGS = sorted(Path(__file__).resolve().parent.parent.joinpath("configs").rglob("*.yaml"))
+
+
+def test_configs_are_shipped():
+    names = {p.name for p in CONFIGS}
+    assert {"synthetic_tiny.yaml", "synthetic_demo.yaml", "cityscapes_pretrain.yaml",
+            "cityscapes_to_kitti360.yaml", "cityscapes_to_semkitti.yaml",
+            "cityscapes_kitti360_semkitti.yaml", "only_source.yaml"} <= names
+    assert packaged_config("synthetic_demo.yaml").is_file()
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.stem)
+def test_every_config_loads_and_round_trips(path):
+    config = load_config(path)
+    assert isinstance(config, Config)
+    import yaml
+    assert from_dict(yaml.safe_load(dump_config(config))) == config
+
+
+def test_paper_defaults_match_design():
+    c = load_config(Path("configs/cityscapes_to_kitti360.yaml"))
+    assert c.replay_buffer.source_size == c.replay_buffer.target_size == 300
+    assert c.replay_buffer.temperature == 0.01 and c.replay_buffer.similarity_threshold == 0.95
+    assert (c.adapt.batch.online, c.adapt.batch.target_replay, c.adapt.batch.source_replay,
+            c.adapt.batch.mixed) == (1, 2, 2, 2)
+    assert c.adapt.ema.alpha == 0.99 and c.adapt.mixing.num_cells == 2
+    assert not c.adapt.trainable.encoder and not c.adapt.trainable.instance_head
+    assert (c.target.height, c.target.width) == (384, 1408)
+    # the base file's values survive, the child's override them
+    assert c.source.kind == "cityscapes" and c.method == "codeps"
+
+
+@pytest.mark.parametrize("data, key", [
+    ({"adapt": {"emma": 1}}, "adapt.emma"),
+    ({"adapt": {"ema": {"alpha": "high"}}}, "adapt.ema.alpha"),
+    ({"model": {"encoder_depth": 19}}, "model.encoder_depth"),
+    ({"replay_buffer": {"target_sampling": "fifo"}}, "replay_buffer.target_sampling"),
+    ({"adapt": {"trainable": {"encoder": 1}}}, "adapt.trainable.encoder"),
+    ({"target": {"intrinsics": [1, 2, 3]}}, "target.intrinsics"),
+])
+def test_bad_values_name_the_key(data, key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        from_dict(data)
+
+
+def test_overrides_are_typed_and_checked():
+    c = from_dict({}, ["adapt.ema.alpha=0.9", "target.intrinsics=[1, 2, 3, 4]",
+                       "adapt.updates=false"])
+    assert c.adapt.ema.alpha == 0.9 and c.target.intrinsics == (1.0, 2.0, 3.0, 4.0)
+    assert c.adapt.updates is False
+    with pytest.raises(ConfigError, match="adapt.nope"):
+        from_dict({}, ["adapt.nope=1"])
+    with pytest.raises(ConfigError, match="KEY=VALUE"):
+        from_dict({}, ["adapt.ema.alpha"])
+
+
+def test_missing_and_malformed_files(tmp_path):
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_config(tmp_path / "nope.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("adapt: [1, 2\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_config(bad)
+    loop = tmp_path / "loop.yaml"
+    loop.write_text("base: loop.yaml\n")
+    with pytest.raises(ConfigError, match="includes itself"):
+        load_config(loop)

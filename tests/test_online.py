@@ -1,0 +1,86 @@
+"""Host side of the online loop: fixed-shape batches with zero-weight slots, storage bounds, checks."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from codeps_jax.buffers import SourceBuffer, item_nbytes
+from codeps_jax.config import from_dict
+from codeps_jax.data.sample import Sample
+from codeps_jax.errors import BadFrameError, UserError
+from codeps_jax.online import (_checked, assemble_batch, exclude_ids, gt_panoptic,
+                               make_target_buffer, source_spec, target_spec)
+
+
+def _sample(rng, hw=(32, 96), k=(40.0, 40.0, 48.0, 16.0)):
+    return Sample(frames=rng.integers(0, 256, (3, *hw, 3), dtype=np.uint8), intrinsics=k)
+
+
+def _source(rng, hw=(32, 64), n=3):
+    buf = SourceBuffer(source_spec(hw), n, seed=0)
+    for _ in range(n):
+        buf.add({"frames": rng.integers(0, 256, (3, *hw, 3), dtype=np.uint8),
+                 "intrinsics": np.array([70, 70, 32, 16], np.float32),
+                 "semantic": rng.integers(0, 14, hw).astype(np.uint8),
+                 "semantic_weights": np.ones(hw, np.float32)})
+    return buf
+
+
+def test_batch_has_fixed_shapes_and_zero_weight_slots_while_the_buffer_fills():
+    rng = np.random.default_rng(0)
+    config = from_dict({"replay_buffer": {"target_size": 4}})
+    target = make_target_buffer(config, (32, 96), feature_dim=8)
+    source = _source(rng)
+    shapes = None
+    for i in range(4):
+        sample = _sample(rng)
+        batch = assemble_batch(sample, target, source, config)
+        got = {k: (v.shape, v.dtype) for k, v in batch.items()}
+        assert shapes is None or got == shapes  # the same shapes at every frame: no recompile
+        shapes = got
+        valid = batch["target_valid"]
+        assert valid.tolist() == [1.0] * min(i, 2) + [0.0] * (2 - min(i, 2))
+        for slot in np.flatnonzero(valid == 0):  # empty slots are copies of the online frame
+            np.testing.assert_array_equal(batch["target"][slot], sample.frames)
+        target.maybe_add({"frames": sample.frames, "intrinsics": np.asarray(sample.intrinsics, np.float32)},
+                         rng.normal(size=8))
+    assert batch["source"].shape == (2, 3, 32, 64, 3) and batch["source_weights"].dtype == np.float32
+
+
+def test_replay_frames_of_another_size_are_fitted_to_the_online_frame():
+    rng = np.random.default_rng(1)
+    config = from_dict({})
+    target = make_target_buffer(config, (32, 96), feature_dim=4)
+    target.maybe_add({"frames": _sample(rng).frames, "intrinsics": np.array([40, 40, 48, 16], np.float32)},
+                     np.ones(4))
+    sample = _sample(rng, hw=(64, 192), k=(80.0, 80.0, 96.0, 32.0))
+    batch = assemble_batch(sample, target, _source(rng), config)
+    assert batch["target"].shape == (2, 3, 64, 192, 3)
+    np.testing.assert_allclose(batch["target_k"][0], [80, 80, 96, 32])
+
+
+def test_max_bytes_bounds_the_target_buffer():
+    spec = target_spec((32, 96))
+    per_item = item_nbytes(spec)
+    config = from_dict({"replay_buffer": {"target_size": 300, "max_bytes": 5 * per_item + 10}})
+    assert make_target_buffer(config, (32, 96), 8).capacity == 5
+    config = from_dict({"replay_buffer": {"target_size": 3, "max_bytes": 5 * per_item}})
+    assert make_target_buffer(config, (32, 96), 8).capacity == 3  # the smaller bound wins
+    with pytest.raises(UserError, match="max_bytes"):
+        make_target_buffer(from_dict({"replay_buffer": {"max_bytes": 10}}), (32, 96), 8)
+
+
+def test_ground_truth_panoptic_and_frame_checks():
+    sem = np.array([[0, 11], [255, 11]], np.uint8)
+    inst = np.array([[0, 11003], [0, 11004]], np.int32)
+    np.testing.assert_array_equal(gt_panoptic(sem, inst), [[0, 11003], [255000, 11004]])
+    rng = np.random.default_rng(2)
+    good = _sample(rng)
+    assert _checked(good, 0) is good
+    bad = dataclasses.replace(good, depth=np.full(good.hw, np.nan, np.float32))
+    with pytest.raises(BadFrameError, match="depth"):
+        _checked(bad, 3)
+    with pytest.raises(UserError, match="eval.exclude_classes"):
+        exclude_ids(from_dict({"eval": {"exclude_classes": ["sky", "lava"]}}))
+    assert exclude_ids(from_dict({"eval": {"exclude_classes": ["sky"]}})) == (8,)

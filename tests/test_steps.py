@@ -1,0 +1,209 @@
+"""The jitted adaptation and pretraining steps: one compile per stream, frozen modules untouched,
+EMA in closed form, the motion gate, the NaN guard, and data-parallel pretraining == one device.
+
+All adaptation tests share one compiled step (ResNet-18, target 32x96, source 32x64).
+"""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from codeps_jax import steps
+from codeps_jax.models.codeps import CoDEPSNet
+from codeps_jax.state import create_train_state, ema_update, make_optimizer
+
+HT, WT, HS, WS = 32, 96, 32, 64
+K_T = np.array([37.0, 37.0, 47.5, 20.0], np.float32)
+K_S = np.array([70.0, 70.0, 31.5, 15.5], np.float32)
+ALPHA = 0.9
+SETTINGS = steps.AdaptSettings(ema_alpha=ALPHA, post=steps.PostProcessSettings(top_k=16))
+TRACES = []
+
+
+def _counted_step(state, batch, **kw):
+    TRACES.append(1)  # runs once per trace, never when the compiled step is reused
+    return steps.adapt_step(state, batch, **kw)
+
+
+def _frames(rng, n, h, w):
+    base = rng.integers(0, 256, (n, 1, h, w, 3), dtype=np.uint8)
+    shift = np.roll(base, 1, axis=3), base, np.roll(base, -1, axis=3)
+    return np.concatenate(shift, axis=1)  # a camera panning sideways by one pixel per frame
+
+
+def make_batch(rng, *, valid=(1.0, 0.0)):
+    return {
+        "online": _frames(rng, 1, HT, WT)[0], "online_k": K_T,
+        "target": _frames(rng, 2, HT, WT), "target_k": np.stack([K_T, K_T]),
+        "target_valid": np.array(valid, np.float32),
+        "source": _frames(rng, 2, HS, WS), "source_k": np.stack([K_S, K_S]),
+        "source_semantic": rng.integers(0, 14, (2, HS, WS)).astype(np.uint8),
+        "source_weights": np.ones((2, HS, WS), np.float32),
+    }
+
+
+@pytest.fixture(scope="module")
+def setup():
+    net = CoDEPSNet(encoder_depth=18, pose_encoder_depth=18)
+    variables = net.init(jax.random.PRNGKey(0), (HS, WS))
+    tx = make_optimizer(1e-3)
+    import functools
+    step = jax.jit(functools.partial(_counted_step, net=net, tx=tx, settings=SETTINGS))
+
+    def fresh():
+        return create_train_state(jax.tree.map(jnp.copy, variables), tx=tx,
+                                  trainable=SETTINGS.trainable, key=jax.random.PRNGKey(1),
+                                  motion_window=4)
+
+    return net, variables, step, fresh
+
+
+def test_stream_compiles_once_frozen_bitwise_ema_closed_form(setup):
+    net, variables, step, fresh = setup
+    rng = np.random.default_rng(0)
+    state = fresh()
+    frozen0 = jax.device_get({m: state.params[m] for m in ("encoder", "instance_head")})
+    stats0 = jax.device_get({m: state.batch_stats[m] for m in ("encoder", "instance_head")})
+    ema = jax.device_get(state.ema_params["semantic_head"])
+    students = []
+    for i in range(4):  # the target slots fill up along the stream: shapes stay the same
+        state, out = step(state, make_batch(rng, valid=(float(i > 0), float(i > 1))))
+        assert bool(out["accepted"])
+        students.append(jax.device_get(state.params["semantic_head"]))
+    assert len(TRACES) == 1, "the adaptation step was traced more than once for one stream"
+    # frozen modules (and their BatchNorm statistics) are bitwise unchanged
+    for m in frozen0:
+        for a, b in zip(jax.tree.leaves(frozen0[m]), jax.tree.leaves(state.params[m])):
+            np.testing.assert_array_equal(a, np.asarray(b))
+        for a, b in zip(jax.tree.leaves(stats0[m]), jax.tree.leaves(state.batch_stats[m])):
+            np.testing.assert_array_equal(a, np.asarray(b))
+    # trained modules did change; the trained pose encoder's BN statistics too
+    moved = jax.tree.leaves(jax.tree.map(lambda a, b: np.abs(np.asarray(a) - b).max(),
+                                         state.params["depth_head"],
+                                         jax.device_get(variables["params"]["depth_head"])))
+    assert max(moved) > 0
+    # EMA closed form: e_n = a^n e_0 + sum_k (1 - a) a^(n-k) p_k
+    expected = jax.tree.map(lambda e: ALPHA ** len(students) * e, ema)
+    for k, p in enumerate(students, start=1):
+        expected = jax.tree.map(lambda acc, x: acc + (1 - ALPHA) * ALPHA ** (len(students) - k) * x,
+                                expected, p)
+    for a, b in zip(jax.tree.leaves(expected), jax.tree.leaves(state.ema_params["semantic_head"])):
+        np.testing.assert_allclose(a, np.asarray(b), rtol=1e-5, atol=1e-6)
+    # modules not under EMA copy the student
+    for a, b in zip(jax.tree.leaves(state.params["depth_head"]),
+                    jax.tree.leaves(state.ema_params["depth_head"])):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert int(state.step) == 4 and int(state.rejected) == 0
+    assert out["features"].shape == (512,) and out["panoptic"].shape == (HT, WT)
+    assert out["depth"].shape == (HT, WT) and np.all(np.asarray(out["depth"]) >= 0.1)
+
+
+def test_nan_batch_is_rejected_and_counted(setup):
+    _, _, step, fresh = setup
+    rng = np.random.default_rng(1)
+    state = fresh()
+    state, _ = step(state, make_batch(rng))
+    before = jax.device_get(state)
+    batch = make_batch(rng)
+    batch["online_k"] = np.array([np.nan, 37.0, 47.5, 20.0], np.float32)
+    state, out = step(state, batch)
+    assert not bool(out["accepted"])
+    assert int(state.rejected) == 1 and int(state.step) == int(before.step) + 1
+    for name in ("params", "ema_params", "batch_stats", "opt_state"):
+        for a, b in zip(jax.tree.leaves(getattr(before, name)), jax.tree.leaves(getattr(state, name))):
+            np.testing.assert_array_equal(a, np.asarray(b))
+    np.testing.assert_array_equal(before.motion_window, np.asarray(state.motion_window))
+    # and the run goes on: the next clean frame is accepted
+    state, out = step(state, make_batch(rng))
+    assert bool(out["accepted"]) and int(state.rejected) == 1
+
+
+def test_motion_gate_drops_a_stopped_camera(setup):
+    _, _, step, fresh = setup
+    rng = np.random.default_rng(2)
+    state = fresh()
+    # A full window of typical magnitudes far above what the (barely trained) net predicts:
+    # the current frame looks stopped, so it is dropped and not added to the window.
+    state = state.replace(motion_window=jnp.full((4,), 100.0, jnp.float32),
+                          motion_count=jnp.array(4, jnp.int32))
+    state, out = step(state, make_batch(rng))
+    assert bool(out["gated"]) and bool(out["accepted"])
+    assert len(TRACES) == 1, "changing the window's values must not recompile the step"
+    np.testing.assert_array_equal(np.asarray(state.motion_window), np.full((4,), 100.0))
+    assert int(state.motion_count) == 4
+    # A window that is not full yet never gates; the magnitude is added.
+    state = fresh()
+    state, out = step(state, make_batch(rng))
+    assert not bool(out["gated"])
+    assert int(state.motion_count) == 1
+    np.testing.assert_allclose(float(state.motion_window[0]), float(out["motion"]), rtol=1e-6)
+
+
+def test_ema_update_closed_form_per_module():
+    params = {"semantic_head": {"w": jnp.ones(3)}, "depth_head": {"w": jnp.full(3, 2.0)}}
+    ema = {"semantic_head": {"w": jnp.zeros(3)}, "depth_head": {"w": jnp.zeros(3)}}
+    out = ema_update(ema, params, alpha=0.75, modules=("semantic_head",))
+    np.testing.assert_allclose(out["semantic_head"]["w"], 0.25)
+    np.testing.assert_allclose(out["depth_head"]["w"], 2.0)
+
+
+_PARALLEL = textwrap.dedent("""
+    import json, sys
+    import jax, jax.numpy as jnp, numpy as np, optax
+    from codeps_jax import steps
+    from codeps_jax.models.codeps import CoDEPSNet
+    from codeps_jax.state import create_train_state, make_optimizer
+    assert jax.device_count() == 2, jax.devices()
+    net = CoDEPSNet(encoder_depth=18, pose_encoder_depth=18)
+    h, w = 32, 64
+    rng = np.random.default_rng(0)
+    b = 2
+    frames = rng.integers(0, 256, (b, 3, h, w, 3), dtype=np.uint8)
+    sem = rng.integers(0, 14, (b, h, w)).astype(np.uint8)
+    batch = {"frames": frames, "k": np.tile(np.array([70, 70, 31.5, 15.5], np.float32), (b, 1)),
+             "semantic": sem, "semantic_weights": np.ones((b, h, w), np.float32),
+             "center": rng.random((b, h, w, 1)).astype(np.float32),
+             "center_weights": np.ones((b, h, w), np.float32),
+             "offset": rng.normal(size=(b, h, w, 2)).astype(np.float32),
+             "offset_weights": np.ones((b, h, w), np.float32)}
+    settings = steps.PretrainSettings(flip=True)
+    results = []
+    for devices in (jax.devices()[:1], jax.devices()):
+        variables = net.init(jax.random.PRNGKey(0), (h, w))
+        # plain SGD: Adam's first step is ~lr * sign(g), which turns reduction-order noise in
+        # near-zero gradients into lr-sized differences and would hide real disagreement
+        tx = optax.sgd(1e-3)
+        state = create_train_state(variables, tx=tx, trainable=tuple(variables["params"]),
+                                   key=jax.random.PRNGKey(3))
+        step = steps.make_pretrain_step(net, tx, settings, devices=devices)
+        state = step.place_state(state)
+        losses = []
+        for _ in range(2):
+            state, terms = step(state, step.shard_batch(batch))
+            losses.append(float(terms["loss"]))
+        results.append((jax.device_get(state.params), losses))
+    (p1, l1), (p2, l2) = results
+    diff = max(float(np.abs(np.asarray(a) - np.asarray(b)).max())
+               for a, b in zip(jax.tree.leaves(p1), jax.tree.leaves(p2)))
+    print(json.dumps({"loss_1": l1, "loss_2": l2, "max_param_diff": diff}))
+""")
+
+
+def test_pretraining_two_host_devices_equals_one():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-c", _PARALLEL], env=env, capture_output=True,
+                          text=True, timeout=1200)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    l1, l2 = np.array(result["loss_1"]), np.array(result["loss_2"])
+    assert np.all(np.isfinite(l1))
+    np.testing.assert_allclose(l1, l2, rtol=1e-5)  # both steps: same loss on 1 and 2 devices
+    assert result["max_param_diff"] <= 1e-5
