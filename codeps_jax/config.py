@@ -27,9 +27,9 @@ class ModelConfig:
 
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
-    """One dataset or stream. `kind` picks the loader; sizes are the feed size (H, W)."""
+    """One dataset or stream. `kind` picks the loader (null: none); sizes are the feed size (H, W)."""
 
-    kind: str = "synthetic"
+    kind: str | None = "synthetic"
     root: str | None = None
     split: str = "train"
     domain: str | None = None
