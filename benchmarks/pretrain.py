@@ -1,0 +1,145 @@
+"""Pretraining throughput (source triplets per second) of the data-parallel step on 1 and on N devices.
+
+Each device count runs in a process of its own: on the CPU the N devices are forced host devices
+(XLA_FLAGS=--xla_force_host_platform_device_count=N), which XLA reads once, when jax is first
+imported, so the flag is set before that import. On a GPU machine the counts pick the first N
+real devices ("all" = every visible device). The batch is global (divided among the devices) and
+made of random images and targets; throughput = batch / median step time, the host->device copy of
+each batch included, compile excluded.
+
+  python benchmarks/pretrain.py --encoder 101 --size 512,1024 --batch 6 --devices 1,all \
+      --iters 10 --json benchmarks/results/pretrain_gpu.json
+  python benchmarks/pretrain.py --encoder 18 --size 64,128 --batch 4 --devices 1,2   # CPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+
+def _pair(text: str) -> tuple[int, int]:
+    # Not imported from adapt_step.py like the other helpers: that module imports jax, and the
+    # arguments are parsed before XLA_FLAGS may be set.
+    h, w = (int(v) for v in text.split(","))
+    return h, w
+
+
+def _counts(text: str) -> list[str]:
+    items = [t.strip() for t in text.split(",") if t.strip()]
+    for t in items:
+        if t != "all" and not (t.isdigit() and int(t) >= 1):
+            raise argparse.ArgumentTypeError(f"device counts are positive integers or 'all', got {t!r}")
+    return items
+
+
+def synthetic_batch(batch: int, hw: tuple[int, int], num_classes: int, seed: int = 0) -> dict:
+    """Random arrays shaped as `pretrain_step` reads them (values do not change the cost)."""
+    import numpy as np
+
+    h, w = hw
+    rng = np.random.default_rng(seed)
+    ones = np.ones((batch, h, w), np.float32)
+    return {"frames": rng.integers(0, 256, (batch, 3, h, w, 3), dtype=np.uint8),
+            "k": np.tile(np.array([0.6 * w, 0.6 * w, w / 2, h / 2], np.float32), (batch, 1)),
+            "semantic": rng.integers(0, num_classes, (batch, h, w)).astype(np.uint8),
+            "semantic_weights": ones, "center": rng.random((batch, h, w, 1), np.float32),
+            "center_weights": ones, "offset": rng.standard_normal((batch, h, w, 2), np.float32),
+            "offset_weights": ones}
+
+
+def measure(count: str, args) -> dict:
+    """Throughput on `count` devices; jax is imported here, after XLA_FLAGS is set."""
+    if count != "all":
+        flags = os.environ.get("XLA_FLAGS", "")
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}".strip()
+
+    import jax
+
+    # Its module imports jax; imported only now, after the flag.
+    from adapt_step import commit, device_peak_gb, peak_rss_gb
+
+    from codeps_jax import steps
+    from codeps_jax.models.codeps import CoDEPSNet
+    from codeps_jax.state import create_train_state, make_optimizer
+
+    available = jax.devices()
+    n = len(available) if count == "all" else int(count)
+    if n > len(available):
+        raise SystemExit(f"asked for {n} devices, jax sees {len(available)}: {available}")
+    if args.batch % n:
+        raise SystemExit(f"--batch {args.batch} is not divisible by {n} devices")
+    devices = available[:n]
+    net = CoDEPSNet(encoder_depth=args.encoder, pose_encoder_depth=18)
+    k_init, k_state = jax.random.split(jax.random.PRNGKey(0))
+    variables = net.init(k_init, args.size)
+    tx = make_optimizer(1e-4)
+    state = create_train_state(variables, tx=tx, trainable=tuple(variables["params"]), key=k_state)
+    step = steps.make_pretrain_step(net, tx, steps.PretrainSettings(), devices)
+    state = step.place_state(state)
+    host_batch = synthetic_batch(args.batch, args.size, net.num_classes)
+
+    times = []
+    for _ in range(args.iters + 1):  # call 0 compiles
+        t = time.perf_counter()
+        state, terms = step(state, step.shard_batch(host_batch))
+        jax.block_until_ready(terms)
+        times.append(time.perf_counter() - t)
+    median_s = statistics.median(times[1:])
+    return {"devices": n, "device": str(devices[0].device_kind), "platform": devices[0].platform,
+            "encoder": args.encoder, "size": list(args.size), "batch": args.batch,
+            "per_device_batch": args.batch // n, "iters": args.iters, "median_s": median_s,
+            "min_s": min(times[1:]), "max_s": max(times[1:]), "compile_s": times[0],
+            "images_per_s": args.batch / median_s, "loss_finite": bool(jax.numpy.isfinite(terms["loss"])),
+            "peak_rss_gb": peak_rss_gb(), "peak_device_gb": device_peak_gb(),
+            "cpu_count": os.cpu_count(), "jax": jax.__version__, "commit": commit()}
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--encoder", type=int, default=101)
+    ap.add_argument("--size", type=_pair, default=(512, 1024), help="H,W (multiples of 32)")
+    ap.add_argument("--batch", type=int, default=6, help="global batch (triplets per step)")
+    ap.add_argument("--iters", type=int, default=5, help="timed steps after the compile")
+    ap.add_argument("--devices", type=_counts, default=["1", "2"],
+                    help="comma-separated device counts, or 'all' (one process each)")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    if args.iters < 1 or args.batch < 1:
+        ap.error("--iters and --batch must be >= 1")
+
+    if len(args.devices) == 1:
+        runs = [measure(args.devices[0], args)]
+    else:
+        runs = []
+        passthrough = ["--encoder", str(args.encoder), "--size", ",".join(map(str, args.size)),
+                       "--batch", str(args.batch), "--iters", str(args.iters)]
+        with tempfile.TemporaryDirectory() as tmp:
+            for i, count in enumerate(args.devices):
+                out = Path(tmp) / f"run{i}.json"
+                subprocess.run([sys.executable, __file__, *passthrough, "--devices", count,
+                                "--json", str(out)], check=True)
+                runs.extend(json.loads(out.read_text())["runs"])
+    base = next((r for r in runs if r["devices"] == 1), None)
+    for r in runs:
+        r["speedup"] = None if base is None else r["images_per_s"] / base["images_per_s"]
+        print(f"{r['devices']} x {r['device']}: {r['images_per_s']:.2f} images/s "
+              f"(step {r['median_s'] * 1e3:.0f} ms, compile {r['compile_s']:.0f} s"
+              + ("" if r["speedup"] is None else f", speedup {r['speedup']:.2f}") + ")", flush=True)
+    result = {"encoder": args.encoder, "size": list(args.size), "batch": args.batch,
+              "iters": args.iters, "runs": runs}
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,129 @@
+"""The benchmark scripts run at tiny sizes and write the JSON they promise (no timing is asserted)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parents[1]
+BENCH = ROOT / "benchmarks"
+TIMEOUT_S = 1800  # a ResNet-18 step compiles in 1-3 min on a 2-core CPU; a script compiles 1-3
+
+ADAPT_KEYS = {"target_size", "source_size", "encoder", "device", "median_s", "min_s", "max_s",
+              "compile_s", "peak_rss_gb", "breakdown"}
+
+
+class _Benchmarks:
+    """Benchmark subprocesses, started once for the module and waited for by the tests.
+
+    pretrain.py runs beside the adapt_step.py -> scaling.py chain (it compiles other programs);
+    scaling.py starts after adapt_step.py, whose compiled step at the same tiny size it then
+    loads from the persistent compilation cache (conftest.py sets JAX_COMPILATION_CACHE_DIR,
+    which the subprocesses inherit).
+    """
+
+    def __init__(self, out: Path):
+        self.out = out
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def start(self, name: str, *args: str) -> None:
+        log = open(self.out / f"{name}.log", "w")
+        self.procs[name] = subprocess.Popen(
+            [sys.executable, str(BENCH / f"{name}.py"), *args, "--json", str(self.json(name))],
+            cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ))
+        log.close()
+
+    def json(self, name: str) -> Path:
+        return self.out / f"{name}.json"
+
+    def wait(self, name: str) -> int:
+        return self.procs[name].wait(timeout=TIMEOUT_S)
+
+    def result(self, name: str) -> dict:
+        rc = self.wait(name)
+        log = (self.out / f"{name}.log").read_text()
+        assert rc == 0, f"{name}.py exited with {rc}:\n{log[-4000:]}"
+        return json.loads(self.json(name).read_text())
+
+    def stop(self) -> None:
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+    b = _Benchmarks(tmp_path_factory.mktemp("benchmarks"))
+    b.start("pretrain", "--encoder", "18", "--size", "32,64", "--batch", "2", "--iters", "2",
+            "--devices", "1,2")
+    b.start("adapt_step", "--encoder", "18", "--target-size", "32,64", "--source-size", "32,64",
+            "--iters", "5", "--no-breakdown")
+    yield b
+    b.stop()
+
+
+def _positive_finite(value) -> bool:
+    return isinstance(value, (int, float)) and math.isfinite(value) and value > 0
+
+
+def test_adapt_step_writes_the_promised_keys(bench):
+    r = bench.result("adapt_step")
+    assert ADAPT_KEYS <= set(r), ADAPT_KEYS - set(r)
+    assert r["target_size"] == [32, 64] and r["source_size"] == [32, 64] and r["encoder"] == 18
+    assert isinstance(r["device"], str) and r["device"]
+    for key in ("median_s", "min_s", "max_s", "compile_s", "peak_rss_gb"):
+        assert _positive_finite(r[key]), (key, r[key])
+    assert r["min_s"] <= r["median_s"] <= r["max_s"]
+    assert r["iters"] >= 5
+    assert _positive_finite(r["breakdown"]["host"])
+
+
+def test_scaling_runs_every_sweep_and_plots_it(bench):
+    bench.wait("adapt_step")  # its compiled step serves the image sweep's first size
+    plots = bench.out / "plots"
+    # The image sweep's 32x64 point is adapt_step's program; 64x64 and the replay sweep's 0:0
+    # are the only new compiles (the replay sweep's 2:2 point is the image sweep's first).
+    bench.start("scaling", "--encoder", "18", "--image-sizes", "32,64;64,64",
+                "--replay-counts", "2:2,0:0", "--capacities", "50,100", "--offers", "3",
+                "--dataset-sizes", "100,200", "--source-capacity", "10", "--iters", "2",
+                "--plots", str(plots))
+    r = bench.result("scaling")
+    assert r["sweeps_run"] == ["image", "replay", "buffer", "source"]
+    assert set(r["sweeps"]) == {"image", "replay", "buffer", "source"}
+    x_values = {"image": [2048, 4096], "replay": [7, 1], "buffer": [50, 100], "source": [100, 200]}
+    for name, sweep in r["sweeps"].items():
+        assert [p[sweep["x"]] for p in sweep["points"]] == x_values[name], name
+        for p in sweep["points"]:
+            assert _positive_finite(p["median_s"]) and p["min_s"] <= p["median_s"], (name, p)
+        assert math.isfinite(sweep["loglog_slope"]), name
+        png = Path(sweep["plot"])
+        assert png.name == f"scaling_{name}.png" and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    for p in r["sweeps"]["image"]["points"] + r["sweeps"]["replay"]["points"]:
+        assert _positive_finite(p["compile_s"])
+    assert math.isfinite(r["sweeps"]["replay"]["seconds_per_image"])
+    assert [p["kept"] <= p["offers"] for p in r["sweeps"]["buffer"]["points"]] == [True, True]
+    assert _positive_finite(r["peak_rss_gb"])
+
+
+def test_pretrain_measures_one_and_two_devices(bench):
+    r = bench.result("pretrain")
+    assert (r["encoder"], r["size"], r["batch"]) == (18, [32, 64], 2)
+    runs = r["runs"]
+    assert [run["devices"] for run in runs] == [1, 2]
+    assert [run["per_device_batch"] for run in runs] == [2, 1]
+    for run in runs:
+        for key in ("median_s", "min_s", "max_s", "compile_s", "images_per_s", "speedup",
+                    "peak_rss_gb"):
+            assert _positive_finite(run[key]), (key, run[key])
+        assert run["loss_finite"] is True
+        assert run["images_per_s"] == pytest.approx(2 / run["median_s"])
+    assert runs[0]["speedup"] == pytest.approx(1.0)
