@@ -190,8 +190,11 @@ def main(argv=None):
         "compile_s": compile_s, "peak_rss_gb": peak_rss_gb(), "peak_device_gb": device_peak_gb(),
         "breakdown": {"host": statistics.median(hosts)},
     }
+    print(json.dumps(result, indent=1), flush=True)  # the headline numbers, before the breakdown
     if not args.no_breakdown:
-        result["breakdown"].update(breakdown(net, variables, assemble_batch(frame(99), target, source, config),
+        # the state's arrays, not `variables`: those were donated to the first step
+        current = {"params": state.params, "batch_stats": state.batch_stats}
+        result["breakdown"].update(breakdown(net, current, assemble_batch(frame(99), target, source, config),
                                              settings, iters=3))
     result["peak_rss_gb"] = peak_rss_gb()
     print(json.dumps(result, indent=1))

@@ -1,15 +1,19 @@
 # The demo (`codeps-jax demo`): a source domain like Cityscapes (2:1, neutral daylight, dense
-# city) and a target like KITTI-360 (3.7:1, wide field of view, warm light, more vegetation).
+# city) and a target like KITTI-360 (3.7:1 in the real data, wide field of view, warm light, more
+# vegetation and terrain). Sized to finish on a 2-core CPU in minutes: ResNet-18, small images,
+# a short pretraining; the method's settings are the paper's, buffers scaled to the stream.
 method: codeps
 seed: 0
 model: {encoder_depth: 18, pose_encoder_depth: 18}
-source: {kind: synthetic, domain: source, split: train, num_frames: 400, height: 64, width: 128, seed: 0}
-source_val: {kind: synthetic, domain: source, split: val, num_frames: 40, height: 64, width: 128, seed: 0}
-target: {kind: synthetic, domain: target, split: train, num_frames: 120, height: 64, width: 224, seed: 0}
-pretrain: {steps: 600, batch_size: 6, lr: 0.0005, log_every: 50}
+source: {kind: synthetic, domain: source, split: train, num_frames: 300, height: 64, width: 128, seed: 0}
+source_val: {kind: synthetic, domain: source, split: val, num_frames: 32, height: 64, width: 128, seed: 0}
+target: {kind: synthetic, domain: target, split: train, num_frames: 62, height: 64, width: 224, seed: 0}
+losses: {instance_loss: {sigma: 3.0}}
+pretrain: {steps: 400, batch_size: 4, lr: 0.0005, log_every: 25}
 adapt:
   lr: 0.0001
   checkpoint_every: 1000
-  motion_gate: {window: 30}
+  log_every: 5
+  motion_gate: {window: 20}
 replay_buffer: {source_size: 60, target_size: 30}
 eval: {top_k: 64}
