@@ -14,7 +14,7 @@ from collections import OrderedDict
 import cv2
 import numpy as np
 
-from codeps_jax.data.loaders import read_image
+from codeps_jax.data.loaders import _check_hw, read_image
 from codeps_jax.data.sample import rescale_intrinsics, resize_image
 from codeps_jax.data.sample import Sample
 from codeps_jax.errors import BadFrameError, UserError
@@ -34,18 +34,6 @@ def _check_intrinsics(intrinsics, where: str) -> tuple[float, float, float, floa
         raise UserError(f"{where}: invalid intrinsics fx={fx}, fy={fy}, cx={cx}, cy={cy} "
                         "(finite, fx, fy > 0)")
     return fx, fy, cx, cy
-
-
-def _check_hw(hw):
-    if hw is None:
-        return None
-    try:
-        h, w = (int(v) for v in hw)
-    except (TypeError, ValueError):
-        raise UserError(f"image size must be (H, W), got {hw!r}") from None
-    if h <= 0 or w <= 0:
-        raise UserError(f"image size must be positive, got {hw!r}")
-    return h, w
 
 
 class _TripletStream:

@@ -25,14 +25,13 @@ from collections import OrderedDict
 
 import numpy as np
 
-from codeps_jax.classes import CLASS_NAMES, LABEL_DIVISOR, NUM_CLASSES, PALETTE, SKY
+from codeps_jax.classes import CLASS_NAMES, LABEL_DIVISOR, NUM_CLASSES, SKY
 from codeps_jax.data.sample import Sample
 from codeps_jax.errors import UserError
 
 __all__ = [
     "DOMAINS", "DomainStyle", "STYLES", "default_hw", "domain_intrinsics", "render_sequence",
-    "SyntheticSequence", "contact_sheet", "colorize_depth", "colorize_semantic",
-    "colorize_instance",
+    "SyntheticSequence", "contact_sheet", "colorize_instance",
 ]
 
 DOMAINS: tuple[str, ...] = ("source", "target", "dusk")
@@ -955,24 +954,6 @@ class SyntheticSequence:
 # ----------------------------------------------------------------------------------------------
 # Pictures
 
-def colorize_depth(depth: np.ndarray, percentile: float = 95.0) -> np.ndarray:
-    """Inverse depth in magma, scaled to its 95th percentile (Monodepth2). uint8 [H, W, 3] RGB."""
-    import cv2
-
-    inv = np.where(depth > 0, 1.0 / np.maximum(depth, 1e-6), 0.0)
-    vmax = np.percentile(inv[depth > 0], percentile) if (depth > 0).any() else 1.0
-    norm = np.clip(inv / max(vmax, 1e-6), 0.0, 1.0)
-    bgr = cv2.applyColorMap((norm * 255).astype(np.uint8), cv2.COLORMAP_MAGMA)
-    return bgr[..., ::-1].copy()
-
-
-def colorize_semantic(semantic: np.ndarray) -> np.ndarray:
-    """Our classes in the Cityscapes palette (void black). uint8 [H, W, 3] RGB."""
-    lut = np.zeros((256, 3), np.uint8)
-    lut[:NUM_CLASSES] = np.asarray(PALETTE, np.uint8)
-    return lut[semantic]
-
-
 def colorize_instance(instance: np.ndarray) -> np.ndarray:
     """A random but stable colour per instance id, black where there is none."""
     ids = instance.astype(np.int64)
@@ -992,6 +973,8 @@ def contact_sheet(seq: dict, frames: tuple[int, ...] | None = None) -> np.ndarra
     Returns:
       uint8 [rows*H + gaps, 4*W + gaps, 3] RGB.
     """
+    from codeps_jax.report import colorize_depth, colorize_semantic  # the one place for colour maps
+
     n = len(seq["rgb"])
     if frames is None:
         frames = tuple(sorted(set(np.linspace(0, n - 1, min(4, n)).round().astype(int).tolist())))
