@@ -5,11 +5,11 @@
 method: codeps
 seed: 0
 model: {encoder_depth: 18, pose_encoder_depth: 18}
-source: {kind: synthetic, domain: source, split: train, num_frames: 300, height: 64, width: 128, seed: 0}
-source_val: {kind: synthetic, domain: source, split: val, num_frames: 32, height: 64, width: 128, seed: 0}
-target: {kind: synthetic, domain: target, split: train, num_frames: 62, height: 64, width: 224, seed: 0}
-losses: {instance_loss: {sigma: 3.0}}
-pretrain: {steps: 400, batch_size: 4, lr: 0.0005, log_every: 25}
+source: {kind: synthetic, domain: source, split: train, num_frames: 300, height: 32, width: 64, seed: 0}
+source_val: {kind: synthetic, domain: source, split: val, num_frames: 32, height: 32, width: 64, seed: 0}
+target: {kind: synthetic, domain: target, split: train, num_frames: 82, height: 32, width: 128, seed: 0}
+losses: {instance_loss: {sigma: 2.0}}
+pretrain: {steps: 500, batch_size: 6, lr: 0.0005, log_every: 25}
 adapt:
   lr: 0.0001
   checkpoint_every: 1000
