@@ -166,6 +166,7 @@ class AdaptConfig:
     mixing: MixingConfig = MixingConfig()
     motion_gate: MotionGateConfig = MotionGateConfig()
     color_jitter: ColorJitterConfig = ColorJitterConfig()
+    histogram_matching: bool = True  # source replay histogram-matched to the online frame
     adapt_fraction: float = 0.7
     checkpoint_every: int = 50
     keep_checkpoints: int = 2

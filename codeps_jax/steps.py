@@ -72,6 +72,7 @@ class AdaptSettings:
     mix_cells: int = 2
     motion_gate: bool = True
     motion_factor: float = 10.0
+    histogram_matching: bool = True  # source replay styled like the online frame (the paper)
     jitter: JitterSettings = JitterSettings()
     loss: LossSettings = LossSettings()
     post: PostProcessSettings = PostProcessSettings()
@@ -290,10 +291,12 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
     nt = target.shape[0]
     ns = batch["source"].shape[0]
     target_valid = batch["target_valid"].astype(jnp.float32)
-    if ns:
+    if ns and s.histogram_matching:
         source_hm = match_triplets(batch["source"], jnp.broadcast_to(
             batch["online"][1], (ns,) + batch["online"].shape[1:]))
         source = to_float(source_hm)                            # photometric targets
+    elif ns:
+        source = to_float(batch["source"])
     else:  # "online image only" / "target replay" baselines: no source replay at all
         source = jnp.zeros((0,) + batch["source"].shape[1:], jnp.float32)
 
