@@ -58,6 +58,13 @@ def commit() -> str:
         return "unknown"
 
 
+def write_json(path, result) -> None:
+    """Writes a benchmark's result (creating the folder), the one place all scripts do it."""
+    if path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps(result, indent=1) + "\n")
+
+
 def timed(fn, *args, iters=3):
     """(compile_s, median_s) of a jitted fn."""
     t = time.perf_counter()
@@ -198,9 +205,7 @@ def main(argv=None):
                                              settings, iters=3))
     result["peak_rss_gb"] = peak_rss_gb()
     print(json.dumps(result, indent=1))
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
+    write_json(args.json, result)
     return result
 
 

@@ -135,9 +135,9 @@ def main(argv=None) -> dict:
               + ("" if r["speedup"] is None else f", speedup {r['speedup']:.2f}") + ")", flush=True)
     result = {"encoder": args.encoder, "size": list(args.size), "batch": args.batch,
               "iters": args.iters, "runs": runs}
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
+    from adapt_step import write_json  # after the device-count children ran (it imports jax)
+
+    write_json(args.json, result)
     return result
 
 

@@ -38,7 +38,7 @@ import numpy as np
 
 # Run as a script, this file's folder is sys.path[0]: the per-frame benchmark's helpers are
 # imported from it, not copied.
-from adapt_step import _pair, commit, peak_rss_gb
+from adapt_step import _pair, commit, peak_rss_gb, write_json
 
 from codeps_jax import steps
 from codeps_jax.buffers import SourceBuffer, TargetBuffer, rare_class_sample
@@ -360,9 +360,7 @@ def main(argv=None) -> dict:
         if args.plots:
             sweep["plot"] = str(plot(name, sweep, Path(args.plots)))
     result["peak_rss_gb"] = peak_rss_gb()
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
+    write_json(args.json, result)
     return result
 
 

@@ -60,7 +60,7 @@ def adapt_settings(config: Config, ema_alpha: float | None = None) -> steps.Adap
         motion_gate=a.motion_gate.enabled,
         motion_factor=a.motion_gate.factor,
         histogram_matching=a.histogram_matching,
-        jitter=steps.JitterSettings(**dataclasses.asdict(a.color_jitter)),
+        jitter=a.color_jitter,
         loss=loss_settings(config),
         post=post_settings(config),
     )

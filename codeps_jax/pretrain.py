@@ -36,9 +36,7 @@ def pretrain_settings(config: Config) -> steps.PretrainSettings:
     return steps.PretrainSettings(
         w_depth_recon=w.depth_recon, w_depth_smooth=w.depth_smooth, w_semantic=w.semantic,
         w_center=w.center, w_offset=w.offset, flip=p.flip,
-        jitter=steps.JitterSettings(brightness=p.color_jitter.brightness,
-                                    contrast=p.color_jitter.contrast,
-                                    saturation=p.color_jitter.saturation, hue=p.color_jitter.hue),
+        jitter=p.color_jitter,
         loss=loss_settings(config))
 
 

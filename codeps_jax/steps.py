@@ -22,20 +22,13 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from codeps_jax import image_ops, losses, panoptic
 from codeps_jax.classes import IGNORE_LABEL, LABEL_DIVISOR, THING_IDS
+from codeps_jax.config import ColorJitterConfig as JitterSettings  # one definition of the jitter strengths
 from codeps_jax.geometry import Intrinsics
 from codeps_jax.models.codeps import CoDEPSNet, pooled_features
 from codeps_jax.state import TrainState, all_finite, ema_update, select_tree, trainable_subtree
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-
-
-@dataclasses.dataclass(frozen=True)
-class JitterSettings:
-    brightness: float = 0.2
-    contrast: float = 0.2
-    saturation: float = 0.2
-    hue: float = 0.1
 
 
 @dataclasses.dataclass(frozen=True)
