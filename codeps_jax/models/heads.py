@@ -8,6 +8,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from codeps_jax.models.conv import Conv
+
 DECODER_CHANNELS = (16, 32, 64, 128, 256)
 # torch.nn.Conv2d's default init: kaiming_uniform(a=sqrt(5)) == uniform(+-1/sqrt(fan_in)).
 _torch_default_init = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
@@ -74,12 +76,12 @@ def upsample_nearest_2x(x: jax.Array) -> jax.Array:
 
 
 def _conv3x3(features: int, name: str) -> nn.Conv:
-    return nn.Conv(features, (3, 3), padding=((1, 1), (1, 1)), kernel_init=_torch_default_init,
+    return Conv(features, (3, 3), padding=((1, 1), (1, 1)), kernel_init=_torch_default_init,
                    name=name)
 
 
 def _conv1x1(features: int, name: str, use_bias: bool = True) -> nn.Conv:
-    return nn.Conv(features, (1, 1), padding=((0, 0), (0, 0)), use_bias=use_bias,
+    return Conv(features, (1, 1), padding=((0, 0), (0, 0)), use_bias=use_bias,
                    kernel_init=_torch_default_init, name=name)
 
 
@@ -146,7 +148,7 @@ class DepthHead(nn.Module):
         for s in range(4):
             # Reflection padding, as the release's nn.ReflectionPad2d(1) before the 3x3 conv.
             padded = jnp.pad(decoded[s], ((0, 0), (1, 1), (1, 1), (0, 0)), mode="reflect")
-            d = nn.Conv(1, (3, 3), padding="VALID", kernel_init=_torch_default_init,
+            d = Conv(1, (3, 3), padding="VALID", kernel_init=_torch_default_init,
                         name=f"dispconvs_{s}")(padded)
             if s == 0:
                 disp = nn.sigmoid(d)
@@ -196,7 +198,7 @@ class _SeparableConv(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array, *, train: bool) -> jax.Array:
         channels = x.shape[-1]
-        x = nn.Conv(channels, (5, 5), padding=((2, 2), (2, 2)), feature_group_count=channels,
+        x = Conv(channels, (5, 5), padding=((2, 2), (2, 2)), feature_group_count=channels,
                     use_bias=False, kernel_init=_torch_default_init, name="depthwise")(x)
         x = nn.relu(_bn(train, "depthwise_bn")(x))
         x = _conv1x1(self.features, "pointwise", use_bias=False)(x)

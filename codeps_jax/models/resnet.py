@@ -7,6 +7,8 @@ from typing import Sequence
 import flax.linen as nn
 import jax
 
+from codeps_jax.models.conv import Conv
+
 # Blocks per stage and whether the stage is made of bottleneck blocks (torchvision's table).
 STAGE_SIZES: dict[int, tuple[int, int, int, int]] = {
     18: (2, 2, 2, 2),
@@ -43,7 +45,7 @@ def _check_depth(depth: int) -> None:
 def _conv(features: int, kernel: int, stride: int, name: str) -> nn.Conv:
     # Explicit symmetric zero padding (PyTorch semantics); "SAME" pads asymmetrically for stride 2.
     pad = kernel // 2
-    return nn.Conv(features, (kernel, kernel), strides=(stride, stride),
+    return Conv(features, (kernel, kernel), strides=(stride, stride),
                    padding=((pad, pad), (pad, pad)), use_bias=False,
                    kernel_init=_kaiming_fan_out, name=name)
 
@@ -140,7 +142,7 @@ class ResNet(nn.Module):
         block_cls = Bottleneck if BOTTLENECK[self.depth] else BasicBlock
         expansion = 4 if BOTTLENECK[self.depth] else 1
 
-        y = nn.Conv(64, (7, 7), strides=(2, 2), padding=((3, 3), (3, 3)), use_bias=False,
+        y = Conv(64, (7, 7), strides=(2, 2), padding=((3, 3), (3, 3)), use_bias=False,
                     kernel_init=_kaiming_fan_out, name="conv1")(x)
         y = nn.relu(_bn(train, "bn1")(y))
         features = [y]

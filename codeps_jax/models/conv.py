@@ -1,0 +1,128 @@
+"""Convolution lowering that avoids XLA:CPU's slow convolution kernels.
+
+XLA:CPU runs some convolutions far below its matrix-multiply speed: on the 2-core CI machine a
+3x3 512->512 convolution of 6 maps of 2x4 pixels takes 137 ms forward and 282 ms forward+backward,
+while the same product written as shifted slices and one matmul takes 6 ms and 12 ms; ResNet
+weight gradients are 1.3-3x slower than the matmul form at most stage sizes. `conv_general_dilated`
+is a drop-in for `jax.lax.conv_general_dilated` (flax's `nn.Conv` takes it as its
+`conv_general_dilated` attribute, so parameters and checkpoints are unchanged): on the CPU backend
+it lowers NHWC/HWIO convolutions (any stride, padding and kernel dilation; dense or depthwise) to
+`kh*kw` strided slices concatenated along channels and one `dot`; on GPU/TPU, and for anything
+else (input dilation, grouped convolutions that are not depthwise), it calls XLA's convolution.
+
+`conv_implementation("xla" | "im2col" | "auto")` picks the lowering for the code traced inside it
+(default "auto": im2col on the CPU); the choice is made at trace time, so a jitted function keeps
+the lowering it was traced with.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import contextvars
+import functools
+from typing import Iterator, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+IMPLEMENTATIONS = ("auto", "xla", "im2col")
+_IMPL: contextvars.ContextVar[str] = contextvars.ContextVar("codeps_jax_conv_impl", default="auto")
+
+# flax's NHWC / HWIO / NHWC dimension numbers for 2-D convolutions.
+# "auto" keeps XLA's kernel for dense k x k convolutions with fewer output channels than this: the
+# im2col matrix (k*k times the input) is then memory-bound (a 240->14 3x3 conv at 64x128 runs
+# 3x slower as im2col), while from 64 outputs on the matmul wins or ties at every size measured.
+_MIN_COUT = 64
+_NHWC = lax.ConvDimensionNumbers(lhs_spec=(0, 3, 1, 2), rhs_spec=(3, 2, 0, 1), out_spec=(0, 3, 1, 2))
+
+
+@contextlib.contextmanager
+def conv_implementation(name: str) -> Iterator[None]:
+    """Use lowering `name` ("auto", "xla", "im2col") for convolutions traced in this context."""
+    if name not in IMPLEMENTATIONS:
+        raise ValueError(f"conv implementation must be one of {IMPLEMENTATIONS}, got {name!r}")
+    token = _IMPL.set(name)
+    try:
+        yield
+    finally:
+        _IMPL.reset(token)
+
+
+def current_implementation() -> str:
+    """The lowering convolutions traced now get: "xla" or "im2col" ("auto" resolved)."""
+    name = _IMPL.get()
+    if name == "auto":
+        return "im2col" if jax.default_backend() == "cpu" else "xla"
+    return name
+
+
+def _is_nhwc(dimension_numbers, ndim: int) -> bool:
+    if ndim != 4:
+        return False
+    if dimension_numbers is None:
+        return False
+    if isinstance(dimension_numbers, lax.ConvDimensionNumbers):
+        return tuple(dimension_numbers) == tuple(_NHWC)
+    return tuple(dimension_numbers) == ("NHWC", "HWIO", "NHWC")
+
+
+def conv_general_dilated(lhs: jax.Array, rhs: jax.Array, window_strides: Sequence[int],
+                         padding, lhs_dilation: Sequence[int] | None = None,
+                         rhs_dilation: Sequence[int] | None = None, dimension_numbers=None,
+                         feature_group_count: int = 1, batch_group_count: int = 1,
+                         precision=None, preferred_element_type=None) -> jax.Array:
+    """`lax.conv_general_dilated` with the im2col lowering on the CPU (see the module docstring).
+
+    Args (as lax): lhs [N, H, W, Cin]; rhs [kh, kw, Cin / groups, Cout]; padding "SAME", "VALID"
+    or ((top, bottom), (left, right)).
+    Returns:
+      [N, Ho, Wo, Cout].
+    """
+    def native():
+        return lax.conv_general_dilated(
+            lhs, rhs, window_strides, padding, lhs_dilation=lhs_dilation,
+            rhs_dilation=rhs_dilation, dimension_numbers=dimension_numbers,
+            feature_group_count=feature_group_count, batch_group_count=batch_group_count,
+            precision=precision, preferred_element_type=preferred_element_type)
+
+    cin = lhs.shape[-1]
+    depthwise = feature_group_count == cin and rhs.shape[2] == 1 and rhs.shape[3] == cin
+    if (current_implementation() != "im2col" or not _is_nhwc(dimension_numbers, lhs.ndim)
+            or batch_group_count != 1 or any(d != 1 for d in (lhs_dilation or (1, 1)))
+            or (feature_group_count != 1 and not depthwise)):
+        return native()
+    kh, kw = rhs.shape[:2]
+    if _IMPL.get() == "auto" and not (depthwise or kh * kw == 1 or rhs.shape[3] >= _MIN_COUT):
+        return native()
+    sh, sw = window_strides
+    dh, dw = rhs_dilation or (1, 1)
+    if isinstance(padding, str):
+        pads = lax.padtype_to_pads(lhs.shape[1:3], ((kh - 1) * dh + 1, (kw - 1) * dw + 1),
+                                   window_strides, padding)
+    else:
+        pads = [tuple(p) for p in padding]
+    x = jnp.pad(lhs, ((0, 0), pads[0], pads[1], (0, 0)))
+    n, h, w, _ = x.shape
+    ho = (h - (kh - 1) * dh - 1) // sh + 1
+    wo = (w - (kw - 1) * dw - 1) // sw + 1
+    if ho < 1 or wo < 1:
+        return native()  # let XLA report the empty output the same way it always does
+
+    def tap(i: int, j: int) -> jax.Array:  # [N, Ho, Wo, Cin] input seen by kernel tap (i, j)
+        return lax.slice(x, (0, i * dh, j * dw, 0),
+                         (n, i * dh + (ho - 1) * sh + 1, j * dw + (wo - 1) * sw + 1, cin),
+                         (1, sh, sw, 1))
+
+    taps = [(i, j) for i in range(kh) for j in range(kw)]
+    if depthwise:  # one multiply-accumulate per tap, per channel
+        out = sum(tap(i, j) * rhs[i, j, 0] for i, j in taps)
+        return out.astype(preferred_element_type) if preferred_element_type else out
+    cols = tap(*taps[0]) if len(taps) == 1 else jnp.concatenate([tap(i, j) for i, j in taps], -1)
+    return jnp.dot(cols, rhs.reshape(kh * kw * cin, rhs.shape[3]), precision=precision,
+                   preferred_element_type=preferred_element_type)
+
+
+# flax's nn.Conv with this lowering; the parameters ("kernel", "bias") are nn.Conv's.
+Conv = functools.partial(nn.Conv, conv_general_dilated=conv_general_dilated)

@@ -1,0 +1,125 @@
+"""The im2col convolution lowering equals XLA's convolution (values and gradients)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from jax import lax
+
+from codeps_jax.models.codeps import CoDEPSNet
+from codeps_jax.models.conv import (Conv, conv_general_dilated, conv_implementation,
+                                    current_implementation)
+
+DN = ("NHWC", "HWIO", "NHWC")
+
+
+def _pair(x, w, *, stride, padding, dilation=(1, 1), groups=1):
+    """(im2col result, XLA result) of the same convolution."""
+    args = dict(window_strides=(stride, stride), padding=padding, rhs_dilation=dilation,
+                dimension_numbers=DN, feature_group_count=groups)
+    with conv_implementation("im2col"):
+        ours = conv_general_dilated(x, w, **args)
+    return ours, lax.conv_general_dilated(x, w, **args)
+
+
+def _random(shape, seed):
+    return jax.random.normal(jax.random.PRNGKey(seed), shape, jnp.float32)
+
+
+@pytest.mark.parametrize("hw,cin,cout,k,stride,padding", [
+    ((16, 24), 3, 8, 7, 2, ((3, 3), (3, 3))),    # ResNet stem
+    ((9, 13), 5, 6, 3, 1, ((1, 1), (1, 1))),     # odd sizes
+    ((9, 13), 5, 6, 3, 2, ((1, 1), (1, 1))),     # stride 2, odd sizes
+    ((8, 8), 4, 7, 1, 2, ((0, 0), (0, 0))),      # 1x1 downsample projection
+    ((2, 4), 16, 16, 3, 1, ((1, 1), (1, 1))),    # the tiny-map case XLA:CPU is slow on
+    ((6, 10), 3, 2, 3, 1, "VALID"),
+    ((7, 10), 3, 2, 3, 2, "SAME"),               # asymmetric SAME padding
+    ((6, 6), 2, 3, 3, 1, ((2, 0), (0, 1))),      # uneven explicit padding
+])
+def test_dense_conv_matches_xla(hw, cin, cout, k, stride, padding):
+    x, w = _random((2, *hw, cin), 0), _random((k, k, cin, cout), 1)
+    ours, ref = _pair(x, w, stride=stride, padding=padding)
+    assert ours.shape == ref.shape
+    np.testing.assert_allclose(ours, ref, rtol=1e-5, atol=1e-5)
+
+
+def test_dilated_and_depthwise_conv_match_xla():
+    x = _random((2, 11, 12, 6), 0)
+    ours, ref = _pair(x, _random((3, 3, 6, 4), 1), stride=1, padding=((2, 2), (2, 2)),
+                      dilation=(2, 2))
+    np.testing.assert_allclose(ours, ref, rtol=1e-5, atol=1e-5)
+    ours, ref = _pair(x, _random((5, 5, 1, 6), 2), stride=1, padding=((2, 2), (2, 2)), groups=6)
+    np.testing.assert_allclose(ours, ref, rtol=1e-5, atol=1e-5)
+
+
+def test_grouped_conv_falls_back_to_xla():
+    x = _random((1, 6, 6, 4), 0)
+    ours, ref = _pair(x, _random((3, 3, 2, 4), 1), stride=1, padding="SAME", groups=2)
+    np.testing.assert_allclose(ours, ref, rtol=1e-6, atol=1e-6)
+
+
+@settings(max_examples=20, deadline=None)
+@given(h=st.integers(1, 9), w=st.integers(1, 9), k=st.sampled_from([1, 3, 5]),
+       stride=st.integers(1, 2), depthwise=st.booleans(), seed=st.integers(0, 1000))
+def test_gradients_match_xla(h, w, k, stride, depthwise, seed):
+    cin = 3
+    x = _random((2, h, w, cin), seed)
+    kernel = _random((k, k, 1 if depthwise else cin, cin if depthwise else 4), seed + 1)
+    pad = ((k // 2, k // 2), (k // 2, k // 2))
+    groups = cin if depthwise else 1
+    probe = _random((2, (h - 1) // stride + 1, (w - 1) // stride + 1,
+                     cin if depthwise else 4), seed + 2)
+
+    def loss(impl, x, kernel):
+        with conv_implementation(impl):
+            y = conv_general_dilated(x, kernel, (stride, stride), pad, dimension_numbers=DN,
+                                     feature_group_count=groups)
+        return jnp.sum(y * probe)
+
+    ours = jax.jit(jax.grad(lambda a, b: loss("im2col", a, b), argnums=(0, 1)))(x, kernel)
+    ref = jax.grad(lambda a, b: loss("xla", a, b), argnums=(0, 1))(x, kernel)
+    for a, b in zip(ours, ref):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+
+
+def test_network_outputs_and_parameter_gradients_match_xla():
+    """The whole CoDEPS network: same parameters, same outputs and gradients under both lowerings."""
+    net = CoDEPSNet(encoder_depth=18, pose_encoder_depth=18)
+    variables = net.init(jax.random.PRNGKey(0), (64, 96))
+    params, stats = variables["params"], variables["batch_stats"]
+    images = jax.random.uniform(jax.random.PRNGKey(1), (2, 64, 96, 3))
+
+    def loss(p, impl):
+        with conv_implementation(impl):
+            feats, _ = net.encode(p["encoder"], stats["encoder"], images, train=False)
+            disp, _ = net.depth(p["depth_head"], feats)
+            logits = net.semantics(p["semantic_head"], feats)
+            inst, _ = net.instances(p["instance_head"], stats["instance_head"], feats, train=False)
+        return (jnp.mean(disp * images[..., :1]) + jnp.mean(jnp.sin(logits))
+                + jnp.mean(inst["center"] * inst["offset"][..., :1]))
+
+    ref_v, ref_g = jax.value_and_grad(loss)(params, "xla")
+    ours_v, ours_g = jax.jit(jax.value_and_grad(loss), static_argnums=1)(params, "im2col")
+    np.testing.assert_allclose(ours_v, ref_v, rtol=1e-5)
+    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(ours_g), jax.tree.leaves(ref_g)):
+        scale = float(jnp.max(jnp.abs(b))) + 1e-12
+        assert float(jnp.max(jnp.abs(a - b))) <= 1e-3 * scale, jax.tree_util.keystr(path)
+
+
+def test_conv_module_parameters_are_nn_conv_parameters():
+    import flax.linen as nn
+    x = jnp.ones((1, 5, 5, 3))
+    ours = Conv(4, (3, 3)).init(jax.random.PRNGKey(0), x)
+    ref = nn.Conv(4, (3, 3)).init(jax.random.PRNGKey(0), x)
+    assert jax.tree.map(jnp.shape, ours) == jax.tree.map(jnp.shape, ref)
+    np.testing.assert_array_equal(ours["params"]["kernel"], ref["params"]["kernel"])
+
+
+def test_implementation_choice():
+    assert current_implementation() == ("im2col" if jax.default_backend() == "cpu" else "xla")
+    with conv_implementation("xla"):
+        assert current_implementation() == "xla"
+    with pytest.raises(ValueError, match="conv implementation"):
+        with conv_implementation("winograd"):
+            pass
