@@ -30,6 +30,7 @@ from codeps_jax.classes import NUM_CLASSES
 from codeps_jax.config import Config
 from codeps_jax.data.sample import Sample
 from codeps_jax.models.codeps import CoDEPSNet
+from codeps_jax.models.conv import IMPLEMENTATIONS, conv_implementation
 from codeps_jax.online import ProtocolMetrics, assemble_batch, make_target_buffer, source_spec
 from codeps_jax.buffers import SourceBuffer
 from codeps_jax.state import create_train_state, make_optimizer
@@ -134,9 +135,15 @@ def main(argv=None):
     ap.add_argument("--encoder", type=int, default=101)
     ap.add_argument("--iters", type=int, default=7, help="timed frames after warm-up (>= 5)")
     ap.add_argument("--no-breakdown", action="store_true")
+    ap.add_argument("--conv", choices=IMPLEMENTATIONS, default="auto",
+                    help="convolution lowering (auto: im2col on the CPU, XLA's kernels elsewhere)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
+    with conv_implementation(args.conv):  # steps are traced on their first call, inside
+        return _run(args)
 
+
+def _run(args):
     (ht, wt), (hs, ws) = args.target_size, args.source_size
     rng = np.random.default_rng(0)
     net = CoDEPSNet(encoder_depth=args.encoder, pose_encoder_depth=18)
@@ -190,6 +197,7 @@ def main(argv=None):
         hosts.append(host)
     result = {
         "target_size": [ht, wt], "source_size": [hs, ws], "encoder": args.encoder,
+        "conv": args.conv,
         "device": str(jax.devices()[0].device_kind), "platform": platform.processor() or platform.machine(),
         "cpu_count": __import__("os").cpu_count(), "jax": jax.__version__, "commit": commit(),
         "iters": len(totals), "median_s": statistics.median(totals), "min_s": min(totals),

@@ -68,6 +68,7 @@ def measure(count: str, args) -> dict:
 
     from codeps_jax import steps
     from codeps_jax.models.codeps import CoDEPSNet
+    from codeps_jax.models.conv import conv_implementation
     from codeps_jax.state import create_train_state, make_optimizer
 
     available = jax.devices()
@@ -87,14 +88,15 @@ def measure(count: str, args) -> dict:
     host_batch = synthetic_batch(args.batch, args.size, net.num_classes)
 
     times = []
-    for _ in range(args.iters + 1):  # call 0 compiles
+    for _ in range(args.iters + 1):  # call 0 compiles (and traces: inside the conv choice)
         t = time.perf_counter()
-        state, terms = step(state, step.shard_batch(host_batch))
+        with conv_implementation(args.conv):
+            state, terms = step(state, step.shard_batch(host_batch))
         jax.block_until_ready(terms)
         times.append(time.perf_counter() - t)
     median_s = statistics.median(times[1:])
     return {"devices": n, "device": str(devices[0].device_kind), "platform": devices[0].platform,
-            "encoder": args.encoder, "size": list(args.size), "batch": args.batch,
+            "encoder": args.encoder, "conv": args.conv, "size": list(args.size), "batch": args.batch,
             "per_device_batch": args.batch // n, "iters": args.iters, "median_s": median_s,
             "min_s": min(times[1:]), "max_s": max(times[1:]), "compile_s": times[0],
             "images_per_s": args.batch / median_s, "loss_finite": bool(jax.numpy.isfinite(terms["loss"])),
@@ -110,6 +112,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--iters", type=int, default=5, help="timed steps after the compile")
     ap.add_argument("--devices", type=_counts, default=["1", "2"],
                     help="comma-separated device counts, or 'all' (one process each)")
+    ap.add_argument("--conv", choices=("auto", "xla", "im2col"), default="auto",
+                    help="convolution lowering (auto: im2col on the CPU, XLA's kernels elsewhere)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     if args.iters < 1 or args.batch < 1:
@@ -120,7 +124,7 @@ def main(argv=None) -> dict:
     else:
         runs = []
         passthrough = ["--encoder", str(args.encoder), "--size", ",".join(map(str, args.size)),
-                       "--batch", str(args.batch), "--iters", str(args.iters)]
+                       "--batch", str(args.batch), "--iters", str(args.iters), "--conv", args.conv]
         with tempfile.TemporaryDirectory() as tmp:
             for i, count in enumerate(args.devices):
                 out = Path(tmp) / f"run{i}.json"
@@ -133,7 +137,7 @@ def main(argv=None) -> dict:
         print(f"{r['devices']} x {r['device']}: {r['images_per_s']:.2f} images/s "
               f"(step {r['median_s'] * 1e3:.0f} ms, compile {r['compile_s']:.0f} s"
               + ("" if r["speedup"] is None else f", speedup {r['speedup']:.2f}") + ")", flush=True)
-    result = {"encoder": args.encoder, "size": list(args.size), "batch": args.batch,
+    result = {"encoder": args.encoder, "conv": args.conv, "size": list(args.size), "batch": args.batch,
               "iters": args.iters, "runs": runs}
     from adapt_step import write_json  # after the device-count children ran (it imports jax)
 

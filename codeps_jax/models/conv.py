@@ -31,10 +31,15 @@ IMPLEMENTATIONS = ("auto", "xla", "im2col")
 _IMPL: contextvars.ContextVar[str] = contextvars.ContextVar("codeps_jax_conv_impl", default="auto")
 
 # flax's NHWC / HWIO / NHWC dimension numbers for 2-D convolutions.
-# "auto" keeps XLA's kernel for dense k x k convolutions with fewer output channels than this: the
-# im2col matrix (k*k times the input) is then memory-bound (a 240->14 3x3 conv at 64x128 runs
-# 3x slower as im2col), while from 64 outputs on the matmul wins or ties at every size measured.
+# Where "auto" uses im2col for a dense k x k convolution (k > 1; 1x1 and depthwise convolutions
+# always take the slice path, which copies nothing): at least _MIN_COUT output channels — with
+# fewer, the k*k-times-larger im2col matrix makes it memory-bound (a 240->14 3x3 conv at 64x128
+# runs 3x slower) — and at most _MAX_PIXELS output pixels per image, where XLA:CPU's kernels fall
+# off (3x3 512->512 on 2x4 maps: 137 vs 6 ms). On large maps XLA's kernels are as fast and im2col
+# only costs memory and compile time (ResNet-101 adapt step at 192x704: 31.0 vs 30.6 s/frame,
+# peak RSS 11.0 vs 7.2 GB, compile 154 vs 111 s).
 _MIN_COUT = 64
+_MAX_PIXELS = 512
 _NHWC = lax.ConvDimensionNumbers(lhs_spec=(0, 3, 1, 2), rhs_spec=(3, 2, 0, 1), out_spec=(0, 3, 1, 2))
 
 
@@ -94,8 +99,6 @@ def conv_general_dilated(lhs: jax.Array, rhs: jax.Array, window_strides: Sequenc
             or (feature_group_count != 1 and not depthwise)):
         return native()
     kh, kw = rhs.shape[:2]
-    if _IMPL.get() == "auto" and not (depthwise or kh * kw == 1 or rhs.shape[3] >= _MIN_COUT):
-        return native()
     sh, sw = window_strides
     dh, dw = rhs_dilation or (1, 1)
     if isinstance(padding, str):
@@ -109,6 +112,9 @@ def conv_general_dilated(lhs: jax.Array, rhs: jax.Array, window_strides: Sequenc
     wo = (w - (kw - 1) * dw - 1) // sw + 1
     if ho < 1 or wo < 1:
         return native()  # let XLA report the empty output the same way it always does
+    if _IMPL.get() == "auto" and not (depthwise or kh * kw == 1
+                                      or (rhs.shape[3] >= _MIN_COUT and ho * wo <= _MAX_PIXELS)):
+        return native()
 
     def tap(i: int, j: int) -> jax.Array:  # [N, Ho, Wo, Cin] input seen by kernel tap (i, j)
         return lax.slice(x, (0, i * dh, j * dw, 0),
