@@ -123,3 +123,18 @@ def test_implementation_choice():
     with pytest.raises(ValueError, match="conv implementation"):
         with conv_implementation("winograd"):
             pass
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="'auto' is XLA's kernel off the CPU")
+def test_auto_uses_im2col_only_where_it_pays():
+    def lowered_to_xla(x_shape, w_shape, groups=1):
+        fn = lambda x, w: conv_general_dilated(x, w, (1, 1), "SAME", dimension_numbers=DN,
+                                               feature_group_count=groups)
+        jaxpr = jax.make_jaxpr(fn)(jnp.zeros(x_shape), jnp.zeros(w_shape))
+        return "conv_general_dilated" in str(jaxpr)
+
+    assert not lowered_to_xla((6, 2, 4, 128), (3, 3, 128, 128))    # small map, many outputs
+    assert lowered_to_xla((6, 64, 128, 240), (3, 3, 240, 14))       # few outputs: memory-bound
+    assert lowered_to_xla((2, 48, 176, 64), (3, 3, 64, 64))         # large map: XLA is as fast
+    assert not lowered_to_xla((2, 48, 176, 64), (1, 1, 64, 256))    # 1x1: a plain matmul
+    assert not lowered_to_xla((2, 48, 176, 64), (5, 5, 1, 64), groups=64)  # depthwise
