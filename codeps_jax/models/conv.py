@@ -11,8 +11,9 @@ it lowers NHWC/HWIO convolutions (any stride, padding and kernel dilation; dense
 else (input dilation, grouped convolutions that are not depthwise), it calls XLA's convolution.
 
 `conv_implementation("xla" | "im2col" | "auto")` picks the lowering for the code traced inside it
-(default "auto": im2col on the CPU); the choice is made at trace time, so a jitted function keeps
-the lowering it was traced with.
+(default "auto": on the CPU, im2col for the convolutions where it is faster — see _MIN_COUT and
+_MAX_PIXELS — and XLA's kernel for the rest); the choice is made at trace time, so a jitted
+function keeps the lowering it was traced with.
 """
 
 from __future__ import annotations
@@ -56,7 +57,8 @@ def conv_implementation(name: str) -> Iterator[None]:
 
 
 def current_implementation() -> str:
-    """The lowering convolutions traced now get: "xla" or "im2col" ("auto" resolved)."""
+    """"xla", or "im2col" where convolutions traced now may take it ("auto" resolved by backend;
+    under "auto" each convolution still falls back to XLA where im2col does not pay)."""
     name = _IMPL.get()
     if name == "auto":
         return "im2col" if jax.default_backend() == "cpu" else "xla"
