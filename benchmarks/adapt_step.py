@@ -136,7 +136,7 @@ def main(argv=None):
     ap.add_argument("--iters", type=int, default=7, help="timed frames after warm-up (>= 5)")
     ap.add_argument("--no-breakdown", action="store_true")
     ap.add_argument("--conv", choices=IMPLEMENTATIONS, default="auto",
-                    help="convolution lowering (auto: im2col on the CPU, XLA's kernels elsewhere)")
+                    help="convolution lowering (auto: im2col on the CPU where it is faster, else XLA's kernels)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     with conv_implementation(args.conv):  # steps are traced on their first call, inside

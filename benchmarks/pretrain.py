@@ -113,7 +113,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--devices", type=_counts, default=["1", "2"],
                     help="comma-separated device counts, or 'all' (one process each)")
     ap.add_argument("--conv", choices=("auto", "xla", "im2col"), default="auto",
-                    help="convolution lowering (auto: im2col on the CPU, XLA's kernels elsewhere)")
+                    help="convolution lowering (auto: im2col on the CPU where it is faster, else XLA's kernels)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     if args.iters < 1 or args.batch < 1:

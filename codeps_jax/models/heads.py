@@ -77,12 +77,12 @@ def upsample_nearest_2x(x: jax.Array) -> jax.Array:
 
 def _conv3x3(features: int, name: str) -> nn.Conv:
     return Conv(features, (3, 3), padding=((1, 1), (1, 1)), kernel_init=_torch_default_init,
-                   name=name)
+                name=name)
 
 
 def _conv1x1(features: int, name: str, use_bias: bool = True) -> nn.Conv:
     return Conv(features, (1, 1), padding=((0, 0), (0, 0)), use_bias=use_bias,
-                   kernel_init=_torch_default_init, name=name)
+                kernel_init=_torch_default_init, name=name)
 
 
 def _bn(train: bool, name: str) -> nn.BatchNorm:
@@ -149,7 +149,7 @@ class DepthHead(nn.Module):
             # Reflection padding, as the release's nn.ReflectionPad2d(1) before the 3x3 conv.
             padded = jnp.pad(decoded[s], ((0, 0), (1, 1), (1, 1), (0, 0)), mode="reflect")
             d = Conv(1, (3, 3), padding="VALID", kernel_init=_torch_default_init,
-                        name=f"dispconvs_{s}")(padded)
+                     name=f"dispconvs_{s}")(padded)
             if s == 0:
                 disp = nn.sigmoid(d)
         return disp
@@ -199,7 +199,7 @@ class _SeparableConv(nn.Module):
     def __call__(self, x: jax.Array, *, train: bool) -> jax.Array:
         channels = x.shape[-1]
         x = Conv(channels, (5, 5), padding=((2, 2), (2, 2)), feature_group_count=channels,
-                    use_bias=False, kernel_init=_torch_default_init, name="depthwise")(x)
+                 use_bias=False, kernel_init=_torch_default_init, name="depthwise")(x)
         x = nn.relu(_bn(train, "depthwise_bn")(x))
         x = _conv1x1(self.features, "pointwise", use_bias=False)(x)
         return nn.relu(_bn(train, "pointwise_bn")(x))

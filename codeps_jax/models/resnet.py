@@ -46,8 +46,8 @@ def _conv(features: int, kernel: int, stride: int, name: str) -> nn.Conv:
     # Explicit symmetric zero padding (PyTorch semantics); "SAME" pads asymmetrically for stride 2.
     pad = kernel // 2
     return Conv(features, (kernel, kernel), strides=(stride, stride),
-                   padding=((pad, pad), (pad, pad)), use_bias=False,
-                   kernel_init=_kaiming_fan_out, name=name)
+                padding=((pad, pad), (pad, pad)), use_bias=False,
+                kernel_init=_kaiming_fan_out, name=name)
 
 
 def _bn(train: bool, name: str) -> nn.BatchNorm:
@@ -143,7 +143,7 @@ class ResNet(nn.Module):
         expansion = 4 if BOTTLENECK[self.depth] else 1
 
         y = Conv(64, (7, 7), strides=(2, 2), padding=((3, 3), (3, 3)), use_bias=False,
-                    kernel_init=_kaiming_fan_out, name="conv1")(x)
+                 kernel_init=_kaiming_fan_out, name="conv1")(x)
         y = nn.relu(_bn(train, "bn1")(y))
         features = [y]
         # max_pool pads with -inf, like torch.nn.MaxPool2d(3, 2, padding=1).
