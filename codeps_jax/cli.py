@@ -80,7 +80,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/demo", help="report directory (default runs/demo)")
     p.add_argument("--cache", default=None,
                    help="cache for rendered frames and the pretrained model (default ~/.cache/codeps_jax)")
-    p.add_argument("--full", action="store_true", help="also run the paper's ablations")
+    p.add_argument("--full", action="store_true",
+                   help="also run the ablations (the paper's, and no histogram matching)")
     p.add_argument("--config", default=None, help="demo config (default: the packaged synthetic_demo.yaml)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
 

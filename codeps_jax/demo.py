@@ -28,6 +28,9 @@ ABLATIONS: dict[str, tuple[str, ...]] = {
                     "adapt.batch.mixed=0"),
     "target_replay": ("adapt.batch.source_replay=0", "adapt.batch.mixed=0"),
     "no_mixing": ("adapt.mixing.mode=none",),
+    # Not in the paper: source replay as is, not histogram-matched to the online frame (the
+    # mixing's style transfer stays). On the synthetic world this matching costs source mIoU.
+    "no_histogram_matching": ("adapt.histogram_matching=false",),
     "random_sampling": ("replay_buffer.source_sampling=random",
                         "replay_buffer.target_sampling=random"),
     "dacs_classmix": ("adapt.mixing.mode=classmix",),
