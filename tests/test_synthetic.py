@@ -1,5 +1,7 @@
 """Tests of the synthetic world: determinism, geometry (reprojection), domain gap, dataset API."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -166,3 +168,33 @@ def test_bad_arguments_raise_user_error():
 def test_contact_sheet_shape(source_seq):
     sheet = synthetic.contact_sheet(source_seq, (0, 5))
     assert sheet.dtype == np.uint8 and sheet.shape == (2 * 64 + 2, 4 * 128 + 6, 3)
+
+
+def test_interpolated_style_ends_and_middle():
+    a, b = synthetic.STYLES["source"], synthetic.STYLES["target"]
+    skip = {"default_hw", "fx_over_w"}
+    for t, end in ((0.0, a), (1.0, b)):
+        s = synthetic.interpolate_styles(a, b, t)
+        for f in dataclasses.fields(synthetic.DomainStyle):
+            if f.name not in skip:
+                assert getattr(s, f.name) == pytest.approx(getattr(end, f.name)), f.name
+        assert s.fx_over_w == pytest.approx(end.fx_over_w)
+    mid = synthetic.STYLES["midway"]
+    assert mid.aspect == pytest.approx(0.5 * (a.aspect + b.aspect))
+    assert mid.sun == pytest.approx(tuple(0.5 * (x + y) for x, y in zip(a.sun, b.sun)))
+    # The vertical field of view is halfway, not fx / W.
+    fx_over_h = 0.5 * (a.fx_over_w * a.aspect + b.fx_over_w * b.aspect)
+    assert mid.fx_over_w * mid.aspect == pytest.approx(fx_over_h)
+    h, w = mid.default_hw
+    assert h == 96 and w % 32 == 0 and abs(w / h - mid.aspect) < 32 / 96
+    with pytest.raises(ValueError, match="t must be in"):
+        synthetic.interpolate_styles(a, b, 1.5)
+
+
+def test_midway_domain_lies_between_source_and_target():
+    stats = {d: _stats(d) for d in ("source", "target", "midway")}
+    veg = [synthetic._CLS["vegetation"], synthetic._CLS["terrain"]]
+    share = {d: stats[d][2][veg].sum() for d in stats}
+    assert share["source"] < share["midway"] < share["target"]
+    warm = {d: stats[d][0][0] - stats[d][0][2] for d in stats}
+    assert warm["source"] < warm["midway"] < warm["target"]

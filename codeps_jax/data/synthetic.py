@@ -34,7 +34,7 @@ __all__ = [
     "SyntheticSequence", "contact_sheet", "colorize_instance",
 ]
 
-DOMAINS: tuple[str, ...] = ("source", "target", "dusk")
+DOMAINS: tuple[str, ...] = ("source", "target", "dusk", "midway")
 _CLS = {name: i for i, name in enumerate(CLASS_NAMES)}
 _FAR = 120.0        # metres of z-depth; beyond it the world is sky (haze hides the seam)
 _NEAR = 0.05
@@ -144,6 +144,36 @@ STYLES: dict[str, DomainStyle] = {
         fog_distance=110.0, exposure=1.35, gamma=1.2, saturation=0.7,
         texture_gain=1.0, texture_scale=0.7, palette_shift=(0.85, 0.92, 1.15)),
 }
+
+
+def interpolate_styles(a: DomainStyle, b: DomainStyle, t: float) -> DomainStyle:
+    """The domain a fraction ``t`` of the way from ``a`` (t = 0) to ``b`` (t = 1).
+
+    Every number (and every element of a tuple) is interpolated linearly, except the focal length,
+    which is interpolated relative to the image *height* (fx / H = fx_over_w * aspect, the vertical
+    field of view) so that the pixel size of things moves evenly; ``default_hw`` keeps H = 96 and
+    rounds W = 96 * aspect to a multiple of 32.
+    """
+    if not 0.0 <= t <= 1.0:
+        raise ValueError(f"interpolate_styles: t must be in [0, 1], got {t}")
+
+    def lerp(x, y):
+        if isinstance(x, tuple):
+            return tuple(lerp(u, v) for u, v in zip(x, y))
+        return (1.0 - t) * x + t * y
+
+    fields = {f.name: lerp(getattr(a, f.name), getattr(b, f.name))
+              for f in dataclasses.fields(DomainStyle) if f.name != "default_hw"}
+    fx_over_h = lerp(a.fx_over_w * a.aspect, b.fx_over_w * b.aspect)
+    fields["fx_over_w"] = fx_over_h / fields["aspect"]
+    fields["default_hw"] = (96, 32 * max(1, round(96 * fields["aspect"] / 32)))
+    return DomainStyle(**fields)
+
+
+# Halfway between the source and the target in every respect (camera, light, layout, content):
+# a domain gap closer to the paper's Cityscapes -> KITTI-360 for our from-scratch network (see the
+# README's demo section).
+STYLES["midway"] = interpolate_styles(STYLES["source"], STYLES["target"], 0.5)
 
 # Per-class albedo (linear RGB in [0, 1]), noise amplitude and noise frequency (1/m).
 _ALBEDO = {
