@@ -86,7 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
 
     p = add("render", "Render synthetic domains to disk in a dataset layout.")
-    p.add_argument("--domain", default="source", help="source | target | dusk")
+    p.add_argument("--domain", default="source", help="source | target | dusk | midway")
     p.add_argument("--frames", type=int, default=30, help="number of frames")
     p.add_argument("--size", type=_pair, default=(64, 128), help="H,W")
     p.add_argument("--seed", type=int, default=0)

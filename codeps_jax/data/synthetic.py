@@ -1,4 +1,5 @@
-"""The embedded synthetic driving world: procedural scenes ray-cast in numpy, three domains.
+"""The embedded synthetic driving world: procedural scenes ray-cast in numpy, four domains
+(source, target, dusk, and midway halfway between source and target).
 
 World frame: X right, Y down (the ground is the plane Y = 0, things stand at Y < 0), Z along the
 road. Camera frame: OpenCV (x right, y down, z forward); poses are camera-to-world 4x4 matrices.
