@@ -146,6 +146,9 @@ class MixingConfig:
     rows: int = 2
     cols: int = 4
     num_cells: int = 2
+    # Pseudo-labels of the pasted target pixels whose EMA confidence (max softmax) is below this
+    # are ignored (255). 0 = every pasted pixel counts, as in the release (DESIGN §2: weights 1).
+    confidence_threshold: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -225,6 +228,8 @@ class Config:
             ("model.encoder_depth", self.model.encoder_depth in (18, 34, 50, 101)),
             ("model.pose_encoder_depth", self.model.pose_encoder_depth in (18, 34)),
             ("adapt.mixing.mode", self.adapt.mixing.mode in ("cutmix", "classmix", "none")),
+            ("adapt.mixing.confidence_threshold",
+             0.0 <= self.adapt.mixing.confidence_threshold <= 1.0),
             ("replay_buffer.source_sampling", self.replay_buffer.source_sampling in ("rcs", "random")),
             ("replay_buffer.target_sampling",
              self.replay_buffer.target_sampling in ("diversity", "random")),

@@ -57,6 +57,7 @@ def adapt_settings(config: Config, ema_alpha: float | None = None) -> steps.Adap
         mix_rows=a.mixing.rows,
         mix_cols=a.mixing.cols,
         mix_cells=a.mixing.num_cells,
+        mix_confidence=a.mixing.confidence_threshold,
         motion_gate=a.motion_gate.enabled,
         motion_factor=a.motion_gate.factor,
         histogram_matching=a.histogram_matching,

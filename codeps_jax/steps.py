@@ -63,6 +63,7 @@ class AdaptSettings:
     mix_rows: int = 2
     mix_cols: int = 4
     mix_cells: int = 2
+    mix_confidence: float = 0.0  # pseudo-labels below this EMA confidence are void (0: none)
     motion_gate: bool = True
     motion_factor: float = 10.0
     histogram_matching: bool = True  # source replay styled like the online frame (the paper)
@@ -220,6 +221,15 @@ def predict_pose(net: CoDEPSNet, params: Mapping, batch_stats: Mapping, cur: jax
 # ---------------------------------------------------------------------------------- adaptation
 
 
+def pseudo_labels(logits: jax.Array, confidence_threshold: float = 0.0) -> jax.Array:
+    """Argmax labels int32 [B, H, W] of logits [B, H, W, C]; 255 where max softmax < threshold."""
+    labels = jnp.argmax(logits, axis=-1).astype(jnp.int32)
+    if confidence_threshold <= 0.0:
+        return labels
+    confident = jnp.max(jax.nn.softmax(logits, axis=-1), axis=-1) >= confidence_threshold
+    return jnp.where(confident, labels, IGNORE_LABEL)
+
+
 def _mixed_images(key, *, source_t, source_sem, source_k, mix_targets, mix_target_labels,
                   target_k, settings: AdaptSettings):
     """Cross-domain mixing (paper Sec. III-C): returns (images float [M, Hs, Ws, 3], labels [M, Hs, Ws]).
@@ -308,7 +318,7 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
     ema = state.ema_params
     n_ema = min(2, 1 + nt)
     ema_logits = net.semantics(ema["semantic_head"], jax.tree.map(lambda f: f[:n_ema], feats_t0))
-    pseudo = jnp.argmax(ema_logits, axis=-1)                   # [n_ema, Ht, Wt]
+    pseudo = pseudo_labels(ema_logits, s.mix_confidence)      # [n_ema, Ht, Wt]
     preds = predict_panoptic(net, ema, stats0, jax.tree.map(lambda f: f[:1], feats_t0), s.post,
                              logits=ema_logits[:1])
 

@@ -46,6 +46,7 @@ def test_paper_defaults_match_design():
     ({"replay_buffer": {"target_sampling": "fifo"}}, "replay_buffer.target_sampling"),
     ({"adapt": {"trainable": {"encoder": 1}}}, "adapt.trainable.encoder"),
     ({"target": {"intrinsics": [1, 2, 3]}}, "target.intrinsics"),
+    ({"adapt": {"mixing": {"confidence_threshold": 1.5}}}, "adapt.mixing.confidence_threshold"),
 ])
 def test_bad_values_name_the_key(data, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):

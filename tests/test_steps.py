@@ -154,6 +154,20 @@ def test_ema_update_closed_form_per_module():
     np.testing.assert_allclose(out["depth_head"]["w"], 2.0)
 
 
+def test_pseudo_labels_void_exactly_the_unconfident_pixels():
+    rng = np.random.default_rng(0)
+    logits = jnp.asarray(rng.normal(scale=3.0, size=(2, 5, 7, 14)), jnp.float32)
+    plain = np.asarray(steps.pseudo_labels(logits))
+    np.testing.assert_array_equal(plain, np.argmax(np.asarray(logits), axis=-1))
+    p = np.exp(np.asarray(logits, np.float64))
+    confidence = (p / p.sum(-1, keepdims=True)).max(-1)
+    threshold = float(np.median(confidence))
+    out = np.asarray(jax.jit(steps.pseudo_labels, static_argnums=1)(logits, threshold))
+    np.testing.assert_array_equal(out == 255, confidence < threshold)
+    np.testing.assert_array_equal(out[confidence >= threshold], plain[confidence >= threshold])
+    assert 0 < np.mean(out == 255) < 1
+
+
 _PARALLEL = textwrap.dedent("""
     import json, sys
     import jax, jax.numpy as jnp, numpy as np, optax
