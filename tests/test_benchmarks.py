@@ -127,3 +127,30 @@ def test_pretrain_measures_one_and_two_devices(bench):
         assert run["loss_finite"] is True
         assert run["images_per_s"] == pytest.approx(2 / run["median_s"])
     assert runs[0]["speedup"] == pytest.approx(1.0)
+
+
+def test_photometric_floor_ranks_the_truth_first_and_scores_a_checkpoint(tmp_path):
+    import jax
+    from codeps_jax.checkpoint import architecture_of, save_model
+    from codeps_jax.models.codeps import CoDEPSNet
+
+    net = CoDEPSNet(encoder_depth=18, pose_encoder_depth=18)
+    model = save_model(tmp_path / "model", net.init(jax.random.PRNGKey(0), (32, 64)),
+                       architecture_of(net))
+    out = tmp_path / "floor.json"
+    proc = subprocess.run(
+        [sys.executable, str(BENCH / "photometric_floor.py"), "--size", "32,96", "--frames", "10",
+         "--max-triplets", "3", "--checkpoint", str(model), "--json", str(out)],
+        cwd=ROOT, capture_output=True, text=True, timeout=TIMEOUT_S)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    r = json.loads(out.read_text())
+    assert r["size"] == [32, 96] and 1 <= r["triplets"] <= 3
+    truth = r["truth"]
+    for name, value in truth.items():
+        assert math.isfinite(value) and value > 0, (name, value)
+        if name != "true_depth_true_pose":
+            assert truth["true_depth_true_pose"] < value, (name, truth)
+    row = r["checkpoints"][str(model)]
+    assert set(row) == {"abs_rel", "depth_to_true", "translation_to_true", "pred_depth_pred_pose",
+                        "pred_depth_scaled_true_pose", "true_depth_pred_pose"}
+    assert all(_positive_finite(v) for v in row.values()), row

@@ -2,13 +2,17 @@
 
 import dataclasses
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from codeps_jax import losses
 from codeps_jax.classes import NUM_CLASSES, SKY, THING_IDS
 from codeps_jax.data import synthetic
 from codeps_jax.data.sample import Sample
 from codeps_jax.errors import UserError
+from codeps_jax.geometry import Intrinsics
 
 
 @pytest.fixture(scope="module")
@@ -92,6 +96,28 @@ def test_reprojection_with_true_depth_and_pose_is_photometrically_consistent(dom
     wrong = dict(seq, depth=seq["depth"] * 1.5)
     err_wrong, _, _ = _warp_error(wrong, t, t - 1)
     assert np.median(err) < 0.8 * np.median(err_wrong), (np.median(err), np.median(err_wrong))
+
+
+def test_photometric_loss_is_lowest_at_the_true_depth_and_pose():
+    """The self-supervised depth signal on this world: the JAX loss (codeps_jax.losses, not the
+    numpy warp above) fed the renderer's depth and camera poses beats wrong depths and no motion."""
+    seq = synthetic.render_sequence("source", 8, (64, 128), seed=2)
+    poses = seq["poses"]
+    ts = [t for t in range(1, 7) if np.linalg.norm(poses[t, :3, 3] - poses[t - 1, :3, 3]) > 0.2][:3]
+    assert ts, "the camera should move"
+    depth, T = synthetic.true_geometry(seq, ts)
+    target = jnp.asarray(seq["rgb"][ts], jnp.float32) / 255
+    neighbours = jnp.asarray(np.stack([seq["rgb"][[t - 1, t + 1]] for t in ts]), jnp.float32) / 255
+    K = Intrinsics.from_values(*seq["intrinsics"])
+    loss = jax.jit(lambda d, T: jnp.mean(losses.photometric_loss(
+        target, neighbours, d, K, T, jax.random.PRNGKey(0))))
+    true = float(loss(depth, T))
+    wrong = {"depth x1.5": float(loss(depth * 1.5, T)), "depth /1.5": float(loss(depth / 1.5, T)),
+             "a 10 m plane": float(loss(np.full_like(depth, 10.0), T)),
+             "no motion": float(loss(depth, np.broadcast_to(np.eye(4, dtype=np.float32), T.shape)))}
+    # measured: true 0.013, the others 0.019-0.035
+    for name, value in wrong.items():
+        assert true < 0.85 * value, (name, true, value)
 
 
 def test_stops_have_exactly_zero_motion_and_identical_frames():

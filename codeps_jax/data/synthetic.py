@@ -23,6 +23,7 @@ import hashlib
 import json
 import os
 from collections import OrderedDict
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -32,7 +33,7 @@ from codeps_jax.errors import UserError
 
 __all__ = [
     "DOMAINS", "DomainStyle", "STYLES", "default_hw", "domain_intrinsics", "render_sequence",
-    "SyntheticSequence", "contact_sheet", "colorize_instance",
+    "true_geometry", "SyntheticSequence", "contact_sheet", "colorize_instance",
 ]
 
 DOMAINS: tuple[str, ...] = ("source", "target", "dusk", "midway")
@@ -883,6 +884,25 @@ def render_sequence(domain: str, num_frames: int, hw: tuple[int, int] | None = N
     out["intrinsics"] = scene.intrinsics.copy()
     out["poses"] = scene.poses.astype(np.float32)
     return out
+
+
+def true_geometry(seq: dict, ts: Sequence[int],
+                  sky_depth: float = 100.0) -> tuple[np.ndarray, np.ndarray]:
+    """The renderer's geometry of frames ts in the form the photometric loss takes.
+
+    Args:
+      seq: as `render_sequence` returns; ts: frame indices with 0 < t < N - 1.
+      sky_depth: depth given to sky pixels (depth 0 in `seq`), the network's maximum by default.
+    Returns:
+      depth float32 [len(ts), H, W, 1] clipped to [0.1, sky_depth], and transforms float32
+      [len(ts), 2, 4, 4] from camera t to cameras t-1 and t+1 (`losses.photometric_loss`'s T).
+    """
+    poses = seq["poses"].astype(np.float64)
+    depth = np.stack([seq["depth"][t] for t in ts])
+    depth = np.where(depth > 0, depth, sky_depth).clip(0.1, sky_depth)[..., None].astype(np.float32)
+    T = np.stack([[np.linalg.inv(poses[t - 1]) @ poses[t], np.linalg.inv(poses[t + 1]) @ poses[t]]
+                  for t in ts]).astype(np.float32)
+    return depth, T
 
 
 class SyntheticSequence:
