@@ -58,6 +58,7 @@ def adapt_settings(config: Config, ema_alpha: float | None = None) -> steps.Adap
         mix_cols=a.mixing.cols,
         mix_cells=a.mixing.num_cells,
         mix_confidence=a.mixing.confidence_threshold,
+        mix_histogram_matching=a.mixing.histogram_matching,
         motion_gate=a.motion_gate.enabled,
         motion_factor=a.motion_gate.factor,
         histogram_matching=a.histogram_matching,

@@ -64,6 +64,7 @@ class AdaptSettings:
     mix_cols: int = 4
     mix_cells: int = 2
     mix_confidence: float = 0.0  # pseudo-labels below this EMA confidence are void (0: none)
+    mix_histogram_matching: bool = True  # each mix's source image styled like its target image
     motion_gate: bool = True
     motion_factor: float = 10.0
     histogram_matching: bool = True  # source replay styled like the online frame (the paper)
@@ -244,7 +245,10 @@ def _mixed_images(key, *, source_t, source_sem, source_k, mix_targets, mix_targe
     m, hs, ws, _ = source_t.shape
     k_jit, k_mask = jax.random.split(key)
     # 1. style transfer: each source image histogram-matched to its own target image.
-    styled = jax.vmap(image_ops.match_histograms)(source_t, to_uint8(mix_targets))
+    if settings.mix_histogram_matching:
+        styled = jax.vmap(image_ops.match_histograms)(source_t, to_uint8(mix_targets))
+    else:
+        styled = source_t
     styled = _jitter(k_jit, to_float(styled)[:, None], settings.jitter)[:, 0]
     # 2. the target image seen through the source camera (constant depth).
     warped, warped_labels = image_ops.warp_to_camera(

@@ -4,6 +4,7 @@ EMA in closed form, the motion gate, the NaN guard, and data-parallel pretrainin
 All adaptation tests share one compiled step (ResNet-18, target 32x96, source 32x64).
 """
 
+import functools
 import json
 import os
 import subprocess
@@ -54,7 +55,6 @@ def setup():
     net = CoDEPSNet(encoder_depth=18, pose_encoder_depth=18)
     variables = net.init(jax.random.PRNGKey(0), (HS, WS))
     tx = make_optimizer(1e-3)
-    import functools
     step = jax.jit(functools.partial(_counted_step, net=net, tx=tx, settings=SETTINGS))
 
     def fresh():
@@ -166,6 +166,40 @@ def test_pseudo_labels_void_exactly_the_unconfident_pixels():
     np.testing.assert_array_equal(out == 255, confidence < threshold)
     np.testing.assert_array_equal(out[confidence >= threshold], plain[confidence >= threshold])
     assert 0 < np.mean(out == 255) < 1
+
+
+@pytest.mark.parametrize("histogram_matching", [True, False])
+def test_mixed_images_paste_target_cells_onto_the_styled_source(histogram_matching):
+    """Cut-mix (paper Fig. 3): 2 of 2x4 cells of the target seen through the source camera, with
+    the teacher's labels, on the source image (histogram-matched to the target, skimage) with its
+    own labels. Jitter off; the target camera sees the source's view shifted by 8 whole pixels."""
+    from skimage.exposure import match_histograms
+
+    rng = np.random.default_rng(5)
+    m, hs, ws, wt = 2, 16, 32, 48
+    source = rng.integers(0, 128, (m, hs, ws, 3), dtype=np.uint8)
+    source_sem = rng.integers(0, 7, (m, hs, ws)).astype(np.uint8)        # classes 0-6
+    target = rng.integers(128, 256, (m, hs, wt, 3), dtype=np.uint8)
+    pseudo = rng.integers(7, 14, (m, hs, wt)).astype(np.int32)             # classes 7-13
+    k_s = np.tile([20.0, 20.0, 15.5, 7.5], (m, 1)).astype(np.float32)
+    k_t = np.tile([20.0, 20.0, 23.5, 7.5], (m, 1)).astype(np.float32)
+    no_jitter = steps.JitterSettings(brightness=0.0, contrast=0.0, saturation=0.0, hue=0.0)
+    settings = steps.AdaptSettings(jitter=no_jitter, mix_histogram_matching=histogram_matching)
+    images, labels = jax.jit(functools.partial(steps._mixed_images, settings=settings))(
+        jax.random.PRNGKey(2), source_t=source, source_sem=source_sem, source_k=k_s,
+        mix_targets=jnp.asarray(target, jnp.float32) / 255, mix_target_labels=pseudo, target_k=k_t)
+    images, labels = np.asarray(images), np.asarray(labels)
+    for i in range(m):
+        styled = (match_histograms(source[i], target[i], channel_axis=-1) if histogram_matching
+                  else source[i]).astype(np.float32) / 255
+        seen = target[i, :, 8:8 + ws].astype(np.float32) / 255
+        pasted = labels[i] >= 7
+        cells = pasted.reshape(2, 8, 4, 8).transpose(0, 2, 1, 3).reshape(8, 64)
+        assert sorted(cells.mean(1)) == [0.0] * 6 + [1.0] * 2  # exactly 2 whole cells
+        np.testing.assert_array_equal(labels[i][pasted], pseudo[i, :, 8:8 + ws][pasted])
+        np.testing.assert_array_equal(labels[i][~pasted], source_sem[i][~pasted])
+        np.testing.assert_allclose(images[i][pasted], seen[pasted], atol=1e-5)
+        np.testing.assert_allclose(images[i][~pasted], styled[~pasted], atol=1.01 / 255)
 
 
 _PARALLEL = textwrap.dedent("""
