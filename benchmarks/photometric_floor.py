@@ -26,20 +26,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from codeps_jax import steps
+from codeps_jax import metrics, steps
 from codeps_jax.checkpoint import load_model
 from codeps_jax.data import synthetic
 
 
-def abs_rel(pred: np.ndarray, gt: np.ndarray, max_depth: float = 80.0) -> float:
-    """Mean over images of |s·pred − gt| / gt on 0 < gt < max_depth, s = per-image median ratio."""
-    out = []
-    for p, g in zip(pred[..., 0], gt):
-        valid = (g > 0) & (g < max_depth)
-        p, g = p[valid], g[valid]
-        p = np.clip(p * np.median(g) / np.median(p), 0.1, max_depth)
-        out.append(float(np.mean(np.abs(p - g) / g)))
-    return float(np.mean(out))
+def abs_rel(pred: np.ndarray, gt: np.ndarray) -> float:
+    """Mean over images of `metrics.depth_errors` AbsRel (median scaling, 0.1-80 m); pred [N,H,W,1]."""
+    return float(np.mean([metrics.depth_errors(p[..., 0], g)["abs_rel"] for p, g in zip(pred, gt)]))
 
 
 def main(argv=None) -> dict:
