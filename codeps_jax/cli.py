@@ -20,7 +20,9 @@ log = logging.getLogger("codeps_jax")
 EXAMPLES = {
     "demo": "codeps-jax demo --out runs/demo          # render, pretrain, adapt; table + pictures",
     "render": "codeps-jax render --domain target --frames 60 --size 64,224 --layout kitti360 --out data/synth",
-    "pretrain": "codeps-jax pretrain --config configs/synthetic_tiny.yaml --out runs/pretrained",
+    "pretrain": ("codeps-jax pretrain --config configs/synthetic_tiny.yaml --out runs/pretrained\n  "
+                 "codeps-jax pretrain --config configs/synthetic_tiny.yaml --init runs/pretrained "
+                 "--set pretrain.steps=1000 --out runs/pretrained_more"),
     "adapt": ("codeps-jax adapt --config configs/synthetic_tiny.yaml --checkpoint runs/pretrained "
               "--out runs/adapt\n  codeps-jax adapt --config configs/synthetic_tiny.yaml --checkpoint "
               "runs/pretrained --out runs/mycam --stream frames/ --intrinsics 718,718,607,185"),
@@ -96,6 +98,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("pretrain", "Pretrain on the labelled source domain; OUT becomes a model checkpoint.")
     config_args(p)
+    p.add_argument("--init", default=None, metavar="DIR",
+                   help="start from this model checkpoint instead of random weights (continue a "
+                        "pretraining, or converted weights); the optimizer starts afresh")
+    p.add_argument("--init-encoder", default=None, metavar="PTH",
+                   help="torchvision ResNet state_dict (e.g. its ImageNet weights) for the encoder; "
+                        "needs the torch extra")
+    p.add_argument("--init-pose-encoder", default=None, metavar="PTH",
+                   help="the same for the pose encoder (conv1 repeated over both frames, halved)")
     p.add_argument("--out", required=True)
 
     p = add("adapt", "Online continual adaptation to the target stream; protocols 1-3.")
@@ -167,11 +177,18 @@ def _load_checkpoint(path: str, config=None):
 
 
 def cmd_pretrain(args) -> int:
-    from codeps_jax.pretrain import pretrain
+    from codeps_jax.pretrain import build_net, initial_variables, pretrain
 
     config = _load_config(args)
+    variables = None if args.init is None else _load_checkpoint(args.init, config)[1]
+    if args.init_encoder or args.init_pose_encoder:
+        from codeps_jax.convert import with_torchvision_encoders
+
+        variables = with_torchvision_encoders(
+            variables if variables is not None else initial_variables(config), build_net(config),
+            encoder=args.init_encoder, pose_encoder=args.init_pose_encoder)
     out = _writable(args.out)
-    pretrain(config, out)
+    pretrain(config, out, variables=variables)
     print(f"pretrained model written to {out}")
     return 0
 

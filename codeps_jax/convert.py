@@ -258,6 +258,94 @@ def _import_torch():
     return torch
 
 
+def _torch_load(src: Path) -> Any:
+    torch = _import_torch()
+    if not src.is_file():
+        raise CheckpointError(f"{src}: no such file")
+    try:
+        return torch.load(src, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises many types for foreign or damaged files
+        raise CheckpointError(f"{src}: cannot be read by torch.load ({type(err).__name__}: "
+                              f"{err})") from None
+
+
+def torchvision_resnet_subtree(state_dict: Mapping[str, Any], net: CoDEPSNet, module: str,
+                               *, where: str = "state_dict") -> dict[str, dict]:
+    """A torchvision ResNet's state_dict (e.g. its ImageNet weights) -> one of our encoders.
+
+    The keys are torchvision's ("conv1.weight", "layer1.0.bn1.running_mean", ...; a "module."
+    prefix is stripped; "fc.*" and "num_batches_tracked" are dropped). For the pose encoder,
+    whose first convolution sees two stacked RGB frames, the 3-channel conv1 kernel is repeated
+    over both frames and halved (Monodepth2's initialisation of its pose ResNet).
+
+    Args:
+      state_dict: torch tensors or numpy arrays.
+      net: the architecture; the ResNet depth of `module` must be the state_dict's.
+      module: "encoder" or "pose_encoder".
+      where: how errors name the source (a file name).
+
+    Returns:
+      {"params": subtree, "batch_stats": subtree} for `module`.
+
+    Raises:
+      CheckpointError: naming the depth mismatch or the unknown / missing / mis-shaped keys.
+    """
+    if module not in ("encoder", "pose_encoder"):
+        raise ValueError(f"module must be 'encoder' or 'pose_encoder', got {module!r}")
+    if not isinstance(state_dict, Mapping) or not state_dict:
+        raise CheckpointError(f"{where}: expected a torchvision ResNet state_dict, got "
+                              f"{type(state_dict).__name__}")
+    sd = {"encoder." + str(k).removeprefix("module."): v for k, v in state_dict.items()
+          if not str(k).endswith("num_batches_tracked")
+          and not str(k).removeprefix("module.").startswith("fc.")}
+    depth = _block_counts(sd, where)
+    want = net.encoder_depth if module == "encoder" else net.pose_encoder_depth
+    if depth != want:
+        raise CheckpointError(f"{where}: a ResNet-{depth}, but the {module} is a ResNet-{want}")
+    expected = torch_key_map(net)[module]
+    unknown = sorted(set(sd) - set(expected))
+    missing = sorted(set(expected) - set(sd))
+    if unknown or missing:
+        raise CheckpointError(f"{where}: not a torchvision ResNet-{depth} state_dict: unknown keys "
+                              f"{[k.removeprefix('encoder.') for k in unknown[:10]]}, missing keys "
+                              f"{[k.removeprefix('encoder.') for k in missing[:10]]}")
+    flat: dict[str, dict] = {"params": {}, "batch_stats": {}}
+    for key, (collection, path, flax_shape) in expected.items():
+        value = _to_numpy(sd[key], f"{where}: {key.removeprefix('encoder.')}")
+        want_shape = _torch_shape(flax_shape)
+        if key == "encoder.conv1.weight" and value.shape[1] * 2 == want_shape[1]:
+            value = np.concatenate([value, value], axis=1) / 2
+        if value.shape != want_shape:
+            raise CheckpointError(f"{where}: {key.removeprefix('encoder.')} has shape "
+                                  f"{value.shape}, expected {want_shape}")
+        flat[collection][path] = jnp.asarray(value.transpose(2, 3, 1, 0) if value.ndim == 4
+                                             else value)
+    return {c: flax.traverse_util.unflatten_dict(flat[c]) for c in flat}
+
+
+def with_torchvision_encoders(variables: Mapping[str, Any], net: CoDEPSNet, *,
+                              encoder: str | os.PathLike | None = None,
+                              pose_encoder: str | os.PathLike | None = None) -> dict:
+    """`variables` with the encoder and/or pose encoder replaced by torchvision ResNet weights.
+
+    Args:
+      variables: {"params", "batch_stats"} of `net` (e.g. a fresh `net.init`).
+      encoder, pose_encoder: torch.save files of torchvision ResNet state_dicts
+        (e.g. resnet101-*.pth, resnet18-*.pth from torchvision's ImageNet weights), or None.
+
+    Returns:
+      The new variables (the input is not modified).
+    """
+    out = {c: dict(variables[c]) for c in ("params", "batch_stats")}
+    for module, path in (("encoder", encoder), ("pose_encoder", pose_encoder)):
+        if path is None:
+            continue
+        sub = torchvision_resnet_subtree(_torch_load(Path(path)), net, module, where=str(path))
+        for c in out:
+            out[c][module] = sub[c]
+    return out
+
+
 def convert_checkpoint(src_path: str | os.PathLike, out_dir: str | os.PathLike) -> dict:
     """Convert a release checkpoint file (e.g. cityscapes_pretrain.pth) to a codeps_jax model dir.
 
@@ -272,15 +360,8 @@ def convert_checkpoint(src_path: str | os.PathLike, out_dir: str | os.PathLike) 
       UserError: torch is not installed.
       CheckpointError: the file is missing or unreadable, or its contents do not convert.
     """
-    torch = _import_torch()
     src = Path(src_path)
-    if not src.is_file():
-        raise CheckpointError(f"{src}: no such file")
-    try:
-        checkpoint = torch.load(src, map_location="cpu", weights_only=True)
-    except Exception as err:  # torch raises many types for foreign or damaged files
-        raise CheckpointError(f"{src}: cannot be read by torch.load ({type(err).__name__}: "
-                              f"{err})") from None
+    checkpoint = _torch_load(src)
     try:
         architecture, variables = convert_state_dict(checkpoint)
     except CheckpointError as err:

@@ -13,7 +13,7 @@ import numpy as np
 from tqdm import tqdm
 
 from codeps_jax import steps
-from codeps_jax.checkpoint import architecture_of, save_model
+from codeps_jax.checkpoint import architecture_of, check_variables, save_model
 from codeps_jax.config import Config, dump_config
 from codeps_jax.errors import BadFrameError, UserError
 from codeps_jax.models.codeps import CoDEPSNet
@@ -28,6 +28,15 @@ def build_net(config: Config) -> CoDEPSNet:
     m = config.model
     return CoDEPSNet(encoder_depth=m.encoder_depth, pose_encoder_depth=m.pose_encoder_depth,
                      num_classes=m.num_classes, thing_mask=m.thing_mask)
+
+
+def _keys(config: Config) -> tuple[jax.Array, jax.Array]:
+    return tuple(jax.random.split(jax.random.PRNGKey(config.seed)))  # (init, train state)
+
+
+def initial_variables(config: Config) -> dict:
+    """The random initialisation `pretrain` starts from when it is given no variables."""
+    return build_net(config).init(_keys(config)[0])
 
 
 def pretrain_settings(config: Config) -> steps.PretrainSettings:
@@ -59,6 +68,10 @@ def pretrain(config: Config, out_dir: Path, *, dataset: Any = None, variables: d
              show_progress: bool = True) -> tuple[CoDEPSNet, dict]:
     """Pretrains all modules on the source set and writes a model checkpoint into `out_dir`.
 
+    `variables` (e.g. a loaded checkpoint: a pretraining to continue, converted weights) replace
+    the random initialisation; they must fit the config's architecture. The optimizer starts
+    afresh either way.
+
     Returns (net, variables). `out_dir` then holds `model/` + `architecture.json` (loadable by
     adapt / evaluate / predict), `config.yaml` and `pretrain_log.json` (loss per logged step).
     """
@@ -68,10 +81,11 @@ def pretrain(config: Config, out_dir: Path, *, dataset: Any = None, variables: d
     hw = config.source.hw or dataset[0].hw
     check_size(hw, "source")
     net = build_net(config)
-    key = jax.random.PRNGKey(config.seed)
-    k_init, k_state = jax.random.split(key)
+    k_init, k_state = _keys(config)
     if variables is None:
         variables = net.init(k_init, hw)
+    else:
+        check_variables(net, variables, where="initial variables")
     tx = make_optimizer(config.pretrain.lr)
     state = create_train_state(variables, tx=tx, trainable=tuple(variables["params"]), key=k_state)
     step = steps.make_pretrain_step(net, tx, pretrain_settings(config))

@@ -111,6 +111,23 @@ def test_pretrain_adapt_evaluate_predict(pretrained):
     assert np.load(pf / "f0.npz")["depth"].shape == (32, 96)
 
 
+def test_pretrain_init_starts_from_the_checkpoint(tmp_path, pretrained):
+    """One step from `--init` moves every parameter by at most the learning rate (Adam's first
+    update is lr * g / (|g| + eps)), and some by a good part of it; a random start would be far."""
+    from codeps_jax.checkpoint import load_model
+    from flax.traverse_util import flatten_dict
+
+    root, cache = pretrained
+    lr = 5e-4
+    ok(cli("pretrain", "--config", TINY, "--set", f"cache_dir={cache}", "--set", "pretrain.steps=1",
+           "--set", f"pretrain.lr={lr}", "--init", root / "pretrained", "--out", tmp_path / "more"))
+    before = flatten_dict(load_model(root / "pretrained")[1]["params"])
+    after = flatten_dict(load_model(tmp_path / "more")[1]["params"])
+    assert before.keys() == after.keys()
+    moved = max(float(np.max(np.abs(np.asarray(after[k]) - np.asarray(before[k])))) for k in before)
+    assert lr / 2 < moved <= lr * (1 + 1e-4), moved
+
+
 def test_bad_inputs_exit_2_with_one_line(tmp_path, pretrained):
     root, cache = pretrained
     ckpt = root / "pretrained"
@@ -120,6 +137,12 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path, pretrained):
                "adapt.bogus")
     user_error(cli("pretrain", "--config", TINY, "--set", "model.encoder_depth=7",
                    "--out", tmp_path / "o"), "model.encoder_depth")
+    user_error(cli("pretrain", "--config", TINY, "--init", tmp_path / "noinit", "--out",
+                   tmp_path / "o"), "noinit")
+    user_error(cli("pretrain", "--config", TINY, "--set", "model.encoder_depth=34", "--init", ckpt,
+                   "--out", tmp_path / "o"), "encoder_depth")
+    user_error(cli("pretrain", "--config", TINY, "--init-encoder", tmp_path / "r18.pth",
+                   "--out", tmp_path / "o"), "r18.pth")
     user_error(cli("adapt", "--config", TINY, "--checkpoint", tmp_path / "nockpt",
                    "--out", tmp_path / "o"), "nockpt")
     user_error(cli("adapt", "--config", TINY, "--set", "model.encoder_depth=34", "--checkpoint",

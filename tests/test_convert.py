@@ -244,3 +244,92 @@ def test_torch_missing_message(monkeypatch, tmp_path):
     assert str(info.value) == ("converting PyTorch weights needs the optional extra: "
                                "pip install 'codeps-jax[torch]'")
     assert not isinstance(info.value, CheckpointError)
+
+
+# ------------------------------------------------------------------ torchvision (ImageNet) encoders
+
+
+def _torchvision_resnet(depth: int, seed: int) -> torch.nn.Module:
+    """A torchvision-layout ResNet (conv1, bn1, layer1..4, fc) with non-trivial BN state."""
+    from torch_release_model import TorchResNet
+
+    torch.manual_seed(seed)
+    model = TorchResNet(depth)
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for bn in (m for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d)):
+            c = bn.num_features
+            bn.running_var.copy_(0.5 + torch.rand(c, generator=gen))
+            bn.running_mean.copy_(0.1 * torch.randn(c, generator=gen))
+            bn.weight.copy_(0.5 + 0.5 * torch.rand(c, generator=gen))
+            bn.bias.copy_(0.1 * torch.randn(c, generator=gen))
+    return model.eval()
+
+
+def _torch_features(model, x):
+    feats = [model.relu(model.bn1(model.conv1(x)))]
+    for layer in (model.layer1, model.layer2, model.layer3, model.layer4):
+        feats.append(layer(model.maxpool(feats[-1]) if len(feats) == 1 else feats[-1]))
+    return feats
+
+
+def test_torchvision_encoder_matches_torch_and_pose_encoder_sees_the_frame_twice():
+    """The encoder gives torchvision's features; the 6-channel pose encoder, fed the same frame
+    twice, gives the 3-channel network's features on that frame (conv1 repeated and halved)."""
+    from codeps_jax.models.codeps import CoDEPSNet
+
+    model = _torchvision_resnet(18, seed=3)
+    state = {"module." + k: v for k, v in model.state_dict().items()}  # a DataParallel save
+    net = CoDEPSNet(encoder_depth=18, pose_encoder_depth=18, num_classes=5)
+    x = torch.rand(2, 3, 64, 96, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        ref = [_nhwc(f) for f in _torch_features(model, x)]
+    xj = jnp.asarray(_nhwc(x))
+    for module, inputs in (("encoder", xj), ("pose_encoder", jnp.concatenate([xj, xj], -1))):
+        sub = convert.torchvision_resnet_subtree(state, net, module)
+        resnet = net.encoder_module if module == "encoder" else net.pose_encoder_module
+        ours = resnet.apply({"params": sub["params"], "batch_stats": sub["batch_stats"]}, inputs,
+                            train=False)
+        assert len(ours) == len(ref) == 5
+        for i, (a, b) in enumerate(zip(ours, ref)):
+            _assert_close(f"{module} feature {i}", a, b)
+    assert np.abs(ref[-1]).max() > 1e-2
+
+
+def test_with_torchvision_encoders_replaces_only_the_encoders(tmp_path):
+    from codeps_jax.models.codeps import CoDEPSNet
+
+    net = CoDEPSNet(encoder_depth=18, pose_encoder_depth=18, num_classes=5)
+    base = net.init(jax.random.PRNGKey(0), (64, 64))
+    path = tmp_path / "resnet18.pth"
+    torch.save(_torchvision_resnet(18, seed=1).state_dict(), path)
+    out = convert.with_torchvision_encoders(base, net, encoder=path)
+    w = torch.load(path)["conv1.weight"].numpy().transpose(2, 3, 1, 0)
+    np.testing.assert_array_equal(out["params"]["encoder"]["conv1"]["kernel"], w)
+    for module in ("pose_encoder", "depth_head", "semantic_head", "instance_head", "pose_head"):
+        for a, b in zip(jax.tree.leaves(out["params"][module]), jax.tree.leaves(base["params"][module])):
+            np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(base["params"]["encoder"]["conv1"]["kernel"], w)  # base untouched
+    both = convert.with_torchvision_encoders(base, net, encoder=path, pose_encoder=path)
+    np.testing.assert_array_equal(both["params"]["pose_encoder"]["conv1"]["kernel"],
+                                  np.concatenate([w, w], axis=2) / 2)
+
+
+def test_torchvision_encoder_errors_name_the_problem(tmp_path):
+    from codeps_jax.models.codeps import CoDEPSNet
+
+    net = CoDEPSNet(encoder_depth=34, pose_encoder_depth=18, num_classes=5)
+    state = _torchvision_resnet(18, seed=0).state_dict()
+    with pytest.raises(CheckpointError, match=r"r18.pth: a ResNet-18, but the encoder is a ResNet-34"):
+        convert.torchvision_resnet_subtree(state, net, "encoder", where="r18.pth")
+    broken = {k: v for k, v in state.items() if k != "layer3.1.bn2.running_var"}
+    broken["layer3.1.bn2.extra"] = torch.zeros(1)
+    with pytest.raises(CheckpointError, match=r"unknown keys \['layer3.1.bn2.extra'\], missing keys "
+                                              r"\['layer3.1.bn2.running_var'\]"):
+        convert.torchvision_resnet_subtree(broken, net, "pose_encoder")
+    bad = dict(state, **{"layer1.0.conv1.weight": torch.zeros(64, 64, 1, 1)})
+    with pytest.raises(CheckpointError, match=r"layer1.0.conv1.weight has shape \(64, 64, 1, 1\)"):
+        convert.torchvision_resnet_subtree(bad, net, "pose_encoder")
+    with pytest.raises(CheckpointError, match="absent.pth: no such file"):
+        convert.with_torchvision_encoders(net.init(jax.random.PRNGKey(0)), net,
+                                          pose_encoder=tmp_path / "absent.pth")
