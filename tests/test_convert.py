@@ -266,13 +266,6 @@ def _torchvision_resnet(depth: int, seed: int) -> torch.nn.Module:
     return model.eval()
 
 
-def _torch_features(model, x):
-    feats = [model.relu(model.bn1(model.conv1(x)))]
-    for layer in (model.layer1, model.layer2, model.layer3, model.layer4):
-        feats.append(layer(model.maxpool(feats[-1]) if len(feats) == 1 else feats[-1]))
-    return feats
-
-
 def test_torchvision_encoder_matches_torch_and_pose_encoder_sees_the_frame_twice():
     """The encoder gives torchvision's features; the 6-channel pose encoder, fed the same frame
     twice, gives the 3-channel network's features on that frame (conv1 repeated and halved)."""
@@ -282,8 +275,12 @@ def test_torchvision_encoder_matches_torch_and_pose_encoder_sees_the_frame_twice
     state = {"module." + k: v for k, v in model.state_dict().items()}  # a DataParallel save
     net = CoDEPSNet(encoder_depth=18, pose_encoder_depth=18, num_classes=5)
     x = torch.rand(2, 3, 64, 96, generator=torch.Generator().manual_seed(0))
+    from torch_release_model import ResnetEncoder
+
+    wrapper = ResnetEncoder(18)  # the release's five-stage feature forward
+    wrapper.encoder = model
     with torch.no_grad():
-        ref = [_nhwc(f) for f in _torch_features(model, x)]
+        ref = [_nhwc(f) for f in wrapper(x)]
     xj = jnp.asarray(_nhwc(x))
     for module, inputs in (("encoder", xj), ("pose_encoder", jnp.concatenate([xj, xj], -1))):
         sub = convert.torchvision_resnet_subtree(state, net, module)
