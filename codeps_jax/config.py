@@ -151,6 +151,10 @@ class MixingConfig:
     confidence_threshold: float = 0.0
     # Style transfer of each mix's source image to its target image (the paper's first step).
     histogram_matching: bool = True
+    # Labels of the pasted target pixels: "ema" (the EMA model's pseudo-labels: the method) or
+    # "ground_truth" (the stream's own labels: a diagnostic upper bound of the mixing, not an
+    # online method; the target buffer then keeps each frame's labels too).
+    target_labels: str = "ema"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -230,6 +234,8 @@ class Config:
             ("model.encoder_depth", self.model.encoder_depth in (18, 34, 50, 101)),
             ("model.pose_encoder_depth", self.model.pose_encoder_depth in (18, 34)),
             ("adapt.mixing.mode", self.adapt.mixing.mode in ("cutmix", "classmix", "none")),
+            ("adapt.mixing.target_labels",
+             self.adapt.mixing.target_labels in ("ema", "ground_truth")),
             ("adapt.mixing.confidence_threshold",
              0.0 <= self.adapt.mixing.confidence_threshold <= 1.0),
             ("replay_buffer.source_sampling", self.replay_buffer.source_sampling in ("rcs", "random")),

@@ -59,6 +59,7 @@ def adapt_settings(config: Config, ema_alpha: float | None = None) -> steps.Adap
         mix_cells=a.mixing.num_cells,
         mix_confidence=a.mixing.confidence_threshold,
         mix_histogram_matching=a.mixing.histogram_matching,
+        mix_target_labels=a.mixing.target_labels,
         motion_gate=a.motion_gate.enabled,
         motion_factor=a.motion_gate.factor,
         histogram_matching=a.histogram_matching,
@@ -231,9 +232,24 @@ def evaluate(net: CoDEPSNet, params: dict, batch_stats: dict, dataset: Any, conf
 # --------------------------------------------------------------------------------- the buffers
 
 
-def target_spec(hw: tuple[int, int]) -> dict:
+def target_spec(hw: tuple[int, int], with_semantic: bool = False) -> dict:
+    """Target-buffer items: frames and intrinsics; the labels too for the ground-truth mixing."""
     h, w = hw
-    return {"frames": ((3, h, w, 3), np.uint8), "intrinsics": ((4,), np.float32)}
+    spec = {"frames": ((3, h, w, 3), np.uint8), "intrinsics": ((4,), np.float32)}
+    if with_semantic:
+        spec["semantic"] = ((h, w), np.uint8)
+    return spec
+
+
+def _ground_truth_mixing(config: Config) -> bool:
+    return config.adapt.mixing.target_labels == "ground_truth"
+
+
+def _target_labels(sample: Sample) -> np.ndarray:
+    if sample.semantic is None:
+        raise UserError(f"adapt.mixing.target_labels=ground_truth needs labelled target frames; "
+                        f"frame {sample.name!r} has no semantic labels")
+    return sample.semantic
 
 
 def source_spec(hw: tuple[int, int]) -> dict:
@@ -272,7 +288,7 @@ def build_source_buffer(config: Config, source: Any, hw: tuple[int, int]) -> Sou
 
 def make_target_buffer(config: Config, hw: tuple[int, int], feature_dim: int) -> TargetBuffer:
     rb = config.replay_buffer
-    spec = target_spec(hw)
+    spec = target_spec(hw, with_semantic=_ground_truth_mixing(config))
     capacity = effective_capacity(rb.target_size, spec, rb.max_bytes)
     if capacity < 1:
         raise UserError(f"replay_buffer.max_bytes={rb.max_bytes} leaves room for no target frame")
@@ -291,14 +307,22 @@ def assemble_batch(sample: Sample, target_buffer: TargetBuffer, source_buffer: S
                                                        "intrinsics": np.zeros((0, 4), np.float32)}
     if len(t_idx) and tgt["frames"].shape[2:4] != sample.frames.shape[1:3]:
         # replay frames of an earlier stage (S -> T1 -> T2) at another size: fit them to this one
-        fitted = [resize_sample(Sample(frames=f, intrinsics=tuple(float(v) for v in kk)), sample.hw)
-                  for f, kk in zip(tgt["frames"], tgt["intrinsics"])]
+        labels = tgt.get("semantic", [None] * len(t_idx))
+        fitted = [resize_sample(Sample(frames=f, intrinsics=tuple(float(v) for v in kk),
+                                       semantic=sem), sample.hw)
+                  for f, kk, sem in zip(tgt["frames"], tgt["intrinsics"], labels)]
         tgt = {"frames": np.stack([r.frames for r in fitted]),
-               "intrinsics": np.stack([_k_array(r) for r in fitted])}
+               "intrinsics": np.stack([_k_array(r) for r in fitted]),
+               **({"semantic": np.stack([r.semantic for r in fitted])} if "semantic" in tgt else {})}
     pad = nt - len(t_idx)
     batch["target"] = np.concatenate([tgt["frames"], np.repeat(sample.frames[None], pad, 0)])
     batch["target_k"] = np.concatenate([tgt["intrinsics"], np.repeat(k[None], pad, 0)])
     batch["target_valid"] = np.concatenate([np.ones(len(t_idx)), np.zeros(pad)]).astype(np.float32)
+    if _ground_truth_mixing(config):  # the labels the mixes paste: online frame, target replay 0
+        online_labels = _target_labels(sample)
+        rows = [online_labels] + ([tgt["semantic"][0] if len(t_idx) else online_labels]
+                                  if nt else [])
+        batch["mix_ground_truth"] = np.stack(rows).astype(np.uint8)
     if ns:
         src = source_buffer.get(source_buffer.sample(ns))
     else:  # baselines without source replay: empty, fixed-shape placeholders
@@ -449,9 +473,10 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
                         if not out["accepted"]:
                             log.warning("frame %d: non-finite loss or gradient, update rejected", i)
                         buffered = resize_sample(sample, hw_buffer)
-                        target_buffer.maybe_add(
-                            {"frames": buffered.frames, "intrinsics": _k_array(buffered)},
-                            out["features"], domain=sample.domain or stage.target.domain or "target")
+                        item = {"frames": buffered.frames, "intrinsics": _k_array(buffered)}
+                        if _ground_truth_mixing(config):
+                            item["semantic"] = _target_labels(buffered)
+                        target_buffer.maybe_add(item, out["features"], domain=sample.domain or stage.target.domain or "target")
                     else:
                         out = jax.device_get(predict_fn(state.ema_params, state.batch_stats,
                                                         sample.frames[1][None]))

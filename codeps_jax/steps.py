@@ -65,6 +65,7 @@ class AdaptSettings:
     mix_cells: int = 2
     mix_confidence: float = 0.0  # pseudo-labels below this EMA confidence are void (0: none)
     mix_histogram_matching: bool = True  # each mix's source image styled like its target image
+    mix_target_labels: str = "ema"  # ema (pseudo-labels) | ground_truth (batch["mix_ground_truth"])
     motion_gate: bool = True
     motion_factor: float = 10.0
     histogram_matching: bool = True  # source replay styled like the online frame (the paper)
@@ -281,7 +282,10 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
         target uint8 [Nt, 3, Ht, Wt, 3]; target_k float [Nt, 4]; target_valid float [Nt] (0 marks
           an empty slot while the target buffer is still filling);
         source uint8 [Ns, 3, Hs, Ws, 3]; source_k float [Ns, 4]; source_semantic uint8 [Ns, Hs, Ws];
-          source_weights float [Ns, Hs, Ws] (CE pixel weights: 3 small instances, 0 void).
+          source_weights float [Ns, Hs, Ws] (CE pixel weights: 3 small instances, 0 void);
+        mix_ground_truth uint8 [min(2, 1 + Nt), Ht, Wt], only with mix_target_labels
+          "ground_truth": the labels of the online frame and of target-replay frame 0, used in
+          place of the EMA pseudo-labels.
     Returns:
       (new state, outputs): outputs hold the EMA model's protocol-1 predictions of the online frame
       *before* the update (depth [Ht, Wt], semantic, panoptic, center, offset), the pooled encoder
@@ -322,7 +326,10 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
     ema = state.ema_params
     n_ema = min(2, 1 + nt)
     ema_logits = net.semantics(ema["semantic_head"], jax.tree.map(lambda f: f[:n_ema], feats_t0))
-    pseudo = pseudo_labels(ema_logits, s.mix_confidence)      # [n_ema, Ht, Wt]
+    if s.mix_target_labels == "ground_truth":  # diagnostic upper bound: the target's own labels
+        pseudo = batch["mix_ground_truth"].astype(jnp.int32)
+    else:
+        pseudo = pseudo_labels(ema_logits, s.mix_confidence)  # [n_ema, Ht, Wt]
     preds = predict_panoptic(net, ema, stats0, jax.tree.map(lambda f: f[:1], feats_t0), s.post,
                              logits=ema_logits[:1])
 

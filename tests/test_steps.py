@@ -4,6 +4,7 @@ EMA in closed form, the motion gate, the NaN guard, and data-parallel pretrainin
 All adaptation tests share one compiled step (ResNet-18, target 32x96, source 32x64).
 """
 
+import dataclasses
 import functools
 import json
 import os
@@ -144,6 +145,36 @@ def test_motion_gate_drops_a_stopped_camera(setup):
     assert not bool(out["gated"])
     assert int(state.motion_count) == 1
     np.testing.assert_allclose(float(state.motion_window[0]), float(out["motion"]), rtol=1e-6)
+
+
+def test_ground_truth_mixing_uses_the_given_labels_in_place_of_the_pseudo_labels(setup):
+    """mix_target_labels="ground_truth" (the diagnostic upper bound): given the EMA model's own
+    argmax of the online frame, the step is the pseudo-label step; other labels change ce_mix and
+    nothing else. Empty target buffer, so both mixes cut from the (un-jittered) online frame."""
+    net, _, step, fresh = setup
+    tx = make_optimizer(1e-3)
+    gt_step = jax.jit(functools.partial(steps.adapt_step, net=net, tx=tx, settings=dataclasses.replace(
+        SETTINGS, mix_target_labels="ground_truth")))
+    rng = np.random.default_rng(11)
+    batch = make_batch(rng, valid=(0.0, 0.0))
+    state = fresh()
+    feats, _ = net.encode(state.params["encoder"], state.batch_stats["encoder"],
+                          jnp.asarray(batch["online"][1:2], jnp.float32) / 255, train=False)
+    own = np.asarray(steps.pseudo_labels(net.semantics(state.ema_params["semantic_head"], feats)))
+    _, ref = step(fresh(), batch)
+    new_state, got = gt_step(fresh(), {**batch, "mix_ground_truth": np.concatenate([own, own]).astype(np.uint8)})
+    for name in ("loss", "ce_mix", "ce_source", "photometric"):
+        np.testing.assert_allclose(float(got[name]), float(ref[name]), rtol=1e-4, err_msg=name)
+    road = np.zeros((2, HT, WT), np.uint8)  # everything pasted is "road"
+    other_state, other = gt_step(fresh(), {**batch, "mix_ground_truth": road})
+    for name in ("ce_source", "photometric"):
+        np.testing.assert_allclose(float(other[name]), float(ref[name]), rtol=1e-5, err_msg=name)
+    # The labels steer the semantic head (Adam's first step moves a weight by ~lr, so a flipped
+    # gradient sign shows as ~2 lr) and nothing else: the depth head's update is the same.
+    diff = lambda m: max(float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in zip(
+        jax.tree.leaves(other_state.params[m]), jax.tree.leaves(new_state.params[m])))
+    assert diff("semantic_head") > 1e-3 and diff("depth_head") < 1e-6
+    assert int(new_state.step) == 1 and bool(got["accepted"])
 
 
 def test_ema_update_closed_form_per_module():
