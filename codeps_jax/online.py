@@ -476,7 +476,8 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
                         item = {"frames": buffered.frames, "intrinsics": _k_array(buffered)}
                         if _ground_truth_mixing(config):
                             item["semantic"] = _target_labels(buffered)
-                        target_buffer.maybe_add(item, out["features"], domain=sample.domain or stage.target.domain or "target")
+                        target_buffer.maybe_add(item, out["features"], domain=sample.domain
+                                                or stage.target.domain or "target")
                     else:
                         out = jax.device_get(predict_fn(state.ema_params, state.batch_stats,
                                                         sample.frames[1][None]))
