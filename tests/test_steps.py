@@ -149,12 +149,13 @@ def test_motion_gate_drops_a_stopped_camera(setup):
 
 def test_ground_truth_mixing_uses_the_given_labels_in_place_of_the_pseudo_labels(setup):
     """mix_target_labels="ground_truth" (the diagnostic upper bound): given the EMA model's own
-    argmax of the online frame, the step is the pseudo-label step; other labels change ce_mix and
-    nothing else. Empty target buffer, so both mixes cut from the (un-jittered) online frame."""
+    argmax of the online frame, the step is the pseudo-label step; other labels steer the semantic
+    head and leave the other losses and the depth head alone. Empty target buffer, so both mixes
+    cut from the (un-jittered) online frame."""
     net, _, step, fresh = setup
     tx = make_optimizer(1e-3)
-    gt_step = jax.jit(functools.partial(steps.adapt_step, net=net, tx=tx, settings=dataclasses.replace(
-        SETTINGS, mix_target_labels="ground_truth")))
+    gt_settings = dataclasses.replace(SETTINGS, mix_target_labels="ground_truth")
+    gt_step = jax.jit(functools.partial(steps.adapt_step, net=net, tx=tx, settings=gt_settings))
     rng = np.random.default_rng(11)
     batch = make_batch(rng, valid=(0.0, 0.0))
     state = fresh()
@@ -162,7 +163,8 @@ def test_ground_truth_mixing_uses_the_given_labels_in_place_of_the_pseudo_labels
                           jnp.asarray(batch["online"][1:2], jnp.float32) / 255, train=False)
     own = np.asarray(steps.pseudo_labels(net.semantics(state.ema_params["semantic_head"], feats)))
     _, ref = step(fresh(), batch)
-    new_state, got = gt_step(fresh(), {**batch, "mix_ground_truth": np.concatenate([own, own]).astype(np.uint8)})
+    own2 = np.concatenate([own, own]).astype(np.uint8)
+    new_state, got = gt_step(fresh(), {**batch, "mix_ground_truth": own2})
     for name in ("loss", "ce_mix", "ce_source", "photometric"):
         np.testing.assert_allclose(float(got[name]), float(ref[name]), rtol=1e-4, err_msg=name)
     road = np.zeros((2, HT, WT), np.uint8)  # everything pasted is "road"
