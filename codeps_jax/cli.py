@@ -88,7 +88,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
 
     p = add("render", "Render synthetic domains to disk in a dataset layout.")
-    p.add_argument("--domain", default="source", help="source | target | dusk | midway")
+    p.add_argument("--domain", default="source",
+                   help="source | target | dusk | midway, or an expression: A~B:T (a fraction T of "
+                        "the way from A to B, e.g. source~target:0.25) or X+B.GROUP (X with B's "
+                        "camera | layout | light | texture, e.g. source+target.camera)")
     p.add_argument("--frames", type=int, default=30, help="number of frames")
     p.add_argument("--size", type=_pair, default=(64, 128), help="H,W")
     p.add_argument("--seed", type=int, default=0)

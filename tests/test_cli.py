@@ -167,6 +167,8 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path, pretrained):
                    "--out", tmp_path / "p"), "--size")
     user_error(cli("convert", tmp_path / "nope.pth", tmp_path / "c"), "nope.pth")
     user_error(cli("render", "--domain", "mars", "--out", tmp_path / "r"), "mars")
+    user_error(cli("render", "--domain", "source~target:2", "--out", tmp_path / "r"),
+               "source~target:2")
     user_error(cli("render", "--layout", "coco", "--out", tmp_path / "r"), "coco")
     user_error(cli("demo", "--config", tmp_path / "none.yaml", "--out", tmp_path / "d"), "none.yaml")
 

@@ -224,3 +224,48 @@ def test_midway_domain_lies_between_source_and_target():
     assert share["source"] < share["midway"] < share["target"]
     warm = {d: stats[d][0][0] - stats[d][0][2] for d in stats}
     assert warm["source"] < warm["midway"] < warm["target"]
+
+
+def test_style_groups_partition_the_style_fields():
+    grouped = [f for fields in synthetic.STYLE_GROUPS.values() for f in fields]
+    assert sorted(grouped) == sorted(f.name for f in dataclasses.fields(synthetic.DomainStyle))
+
+
+def test_domain_expressions_resolve_to_interpolated_and_swapped_styles():
+    s, t, d = (synthetic.STYLES[n] for n in ("source", "target", "dusk"))
+    assert synthetic.domain_style("source~target:0.25") == synthetic.interpolate_styles(s, t, 0.25)
+    assert synthetic.domain_style("source~target:1") == synthetic.interpolate_styles(s, t, 1.0)
+    camera = synthetic.domain_style("source+target.camera")
+    for f in dataclasses.fields(synthetic.DomainStyle):
+        donor = t if f.name in synthetic.STYLE_GROUPS["camera"] else s
+        assert getattr(camera, f.name) == getattr(donor, f.name), f.name
+    # Swaps apply left to right on top of an interpolated base.
+    both = synthetic.domain_style("source~target:0.5+dusk.light+source.camera")
+    mid = synthetic.interpolate_styles(s, t, 0.5)
+    assert both.sun == d.sun and both.aspect == s.aspect and both.tree_rate == mid.tree_rate
+    assert synthetic.default_hw("source+target.camera") == t.default_hw
+
+
+@pytest.mark.parametrize("expr, what", [
+    ("nowhere", "unknown domain 'nowhere'"), ("source~target", "fraction T"),
+    ("source~target:1.5", "fraction T"), ("source~target:half", "fraction T"),
+    ("source~mars:0.5", "unknown domain 'mars'"), ("source+target", "is not B.GROUP"),
+    ("source+target.sound", "is not B.GROUP"), ("source+mars.light", "unknown domain 'mars'"),
+])
+def test_bad_domain_expressions_name_the_problem(expr, what):
+    with pytest.raises(UserError, match="bad synthetic domain") as err:
+        synthetic.domain_style(expr)
+    assert what in str(err.value) and "A~B:T" in str(err.value)
+
+
+def test_derived_domains_render_their_own_worlds():
+    """A derived domain is a world of its own: seeded apart from the built-in domains, stable."""
+    hw = (32, 64)
+    first = synthetic.render_sequence("source+target.texture", 3, hw)
+    again = synthetic.render_sequence("source+target.texture", 3, hw)
+    source = synthetic.render_sequence("source", 3, hw)
+    np.testing.assert_array_equal(first["rgb"], again["rgb"])
+    assert not np.array_equal(first["semantic"], source["semantic"])  # another world, not a restyle
+    # The style is used: the target's camera gives the target's intrinsics.
+    k = synthetic.SyntheticSequence("source+target.camera", 3, (32, 128)).intrinsics
+    np.testing.assert_allclose(k, synthetic.domain_intrinsics("target", (32, 128)))

@@ -6,7 +6,7 @@ import os
 
 from codeps_jax.data.loaders import CityscapesDataset, Kitti360Stream, SemKittiDvpsDataset
 from codeps_jax.data.streams import FolderStream, VideoStream
-from codeps_jax.data.synthetic import DOMAINS, SyntheticSequence
+from codeps_jax.data.synthetic import SyntheticSequence, domain_style
 from codeps_jax.errors import UserError
 
 __all__ = ["KINDS", "open_dataset"]
@@ -33,7 +33,8 @@ def open_dataset(kind: str, *, root=None, split: str = "train", hw=None, domain=
       root: dataset root, image folder or video file (all kinds but synthetic).
       split: train/val (synthetic: a different world per split; cityscapes and semkitti_dvps).
       hw: feed size (H, W); None for the native size.
-      domain: synthetic domain ("source", "target", "dusk"; default "source").
+      domain: synthetic domain ("source", "target", "dusk", "midway" or an expression such as
+        "source~target:0.25"; see `synthetic.domain_style`; default "source").
       num_frames: synthetic sequence length (default 100).
       seed: synthetic world seed.
       intrinsics: (fx, fy, cx, cy) in pixels of the original images (folder, video; optional
@@ -46,8 +47,7 @@ def open_dataset(kind: str, *, root=None, split: str = "train", hw=None, domain=
     """
     if kind == "synthetic":
         domain = "source" if domain is None else domain
-        if domain not in DOMAINS:
-            raise UserError(f"unknown synthetic domain {domain!r}; expected one of {DOMAINS}")
+        domain_style(domain)  # a UserError naming the domain and the accepted forms
         return SyntheticSequence(domain, 100 if num_frames is None else int(num_frames), hw,
                                  seed, split, cache_dir=cache_dir)
     if kind == "cityscapes":

@@ -16,8 +16,7 @@ LAYOUTS = ("cityscapes", "kitti360", "semkitti_dvps")
 def render_to_layout(domain: str, num_frames: int, hw: tuple[int, int], seed: int, layout: str,
                      out: Path, *, split: str = "train") -> dict:
     """Renders `num_frames` frames of `domain` (with a progress bar) and writes them as `layout`."""
-    if domain not in synthetic.DOMAINS:
-        raise UserError(f"unknown domain {domain!r}; choose one of {', '.join(synthetic.DOMAINS)}")
+    synthetic.domain_style(domain)  # a UserError naming the domain and the accepted forms
     if layout not in LAYOUTS:
         raise UserError(f"unknown layout {layout!r}; choose one of {', '.join(LAYOUTS)}")
     seq = synthetic.SyntheticSequence(domain, num_frames, hw, seed=seed, split=split)

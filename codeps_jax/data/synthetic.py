@@ -1,5 +1,6 @@
 """The embedded synthetic driving world: procedural scenes ray-cast in numpy, four domains
-(source, target, dusk, and midway halfway between source and target).
+(source, target, dusk, and midway halfway between source and target), and any domain derived from
+them by a domain expression (`domain_style`: "source~target:0.25", "source+target.camera").
 
 World frame: X right, Y down (the ground is the plane Y = 0, things stand at Y < 0), Z along the
 road. Camera frame: OpenCV (x right, y down, z forward); poses are camera-to-world 4x4 matrices.
@@ -22,6 +23,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import zlib
 from collections import OrderedDict
 from collections.abc import Sequence
 
@@ -32,7 +34,7 @@ from codeps_jax.data.sample import Sample
 from codeps_jax.errors import UserError
 
 __all__ = [
-    "DOMAINS", "DomainStyle", "STYLES", "default_hw", "domain_intrinsics", "render_sequence",
+    "DOMAINS", "DomainStyle", "STYLES", "STYLE_GROUPS", "domain_style", "default_hw", "domain_intrinsics", "render_sequence",
     "true_geometry", "SyntheticSequence", "contact_sheet", "colorize_instance",
 ]
 
@@ -219,10 +221,71 @@ def domain_intrinsics(domain: str, hw: tuple[int, int]) -> np.ndarray:
     return np.array([fx, fx, style.cx_frac * (w - 1), style.cy_frac * (h - 1)], np.float32)
 
 
+# The settings a derived domain can take from another one as a group ("source+target.camera").
+STYLE_GROUPS: dict[str, tuple[str, ...]] = {
+    # the camera (intrinsics, aspect, mounting) and how the vehicle carrying it moves
+    "camera": ("aspect", "default_hw", "fx_over_w", "cx_frac", "cy_frac", "cam_height",
+               "pitch_deg", "speed", "stop_rate"),
+    # what the streets hold: road layout, buildings, vegetation, fences and things
+    "layout": ("road_half_width", "sidewalk_width", "lane_x", "building_setback", "building_prob",
+               "building_height", "tree_rate", "hedge_rate", "fence_rate", "parked_rate",
+               "moving_rate", "person_rate", "cyclist_rate", "truck_fraction"),
+    # sun, sky, haze and the camera's tone curve and colour grading
+    "light": ("sun_elevation", "sun_azimuth", "sun", "ambient", "sky_horizon", "sky_zenith",
+              "haze", "fog_distance", "exposure", "gamma", "saturation", "palette_shift"),
+    # the per-class surface noise's amplitude and frequency
+    "texture": ("texture_gain", "texture_scale"),
+}
+
+_EXPRESSION_HELP = ("a domain is one of {names}, A~B:T (the domain a fraction T in [0, 1] of the "
+                    "way from A to B) or X+B.GROUP (X with B's GROUP settings; GROUP one of "
+                    "{groups}; may repeat: X+B.camera+C.light)")
+
+
+def domain_style(domain: str) -> DomainStyle:
+    """The style of a built-in domain or of a domain expression.
+
+    Expressions (A, B built-in domain names):
+      ``A~B:T``          `interpolate_styles(A, B, T)`, e.g. "source~target:0.25";
+      ``X+B.GROUP``      X (a name or an ``A~B:T``) with the fields of ``STYLE_GROUPS[GROUP]`` taken
+                         from B, e.g. "source+target.camera"; several may follow one another.
+    Raises:
+      UserError: naming the expression and the expected form.
+    """
+    def bad(why: str) -> UserError:
+        return UserError(f"bad synthetic domain {domain!r}: {why}; "
+                         + _EXPRESSION_HELP.format(names=", ".join(STYLES),
+                                                   groups=", ".join(STYLE_GROUPS)))
+
+    def base(name: str) -> DomainStyle:
+        if name not in STYLES:
+            raise bad(f"unknown domain {name!r}")
+        return STYLES[name]
+
+    head, *swaps = str(domain).split("+")
+    if "~" in head:
+        a, _, rest = head.partition("~")
+        b, colon, t = rest.partition(":")
+        try:
+            frac = float(t) if colon else float("nan")
+        except ValueError:
+            frac = float("nan")
+        if not 0.0 <= frac <= 1.0:
+            raise bad(f"{head!r} needs a fraction T in [0, 1] after ':'")
+        style = interpolate_styles(base(a), base(b), frac)
+    else:
+        style = base(head)
+    for swap in swaps:
+        other, dot, group = swap.partition(".")
+        if not dot or group not in STYLE_GROUPS:
+            raise bad(f"{swap!r} is not B.GROUP")
+        donor = base(other)
+        style = dataclasses.replace(style, **{f: getattr(donor, f) for f in STYLE_GROUPS[group]})
+    return style
+
+
 def _style(domain: str) -> DomainStyle:
-    if domain not in STYLES:
-        raise UserError(f"unknown synthetic domain {domain!r}; expected one of {sorted(STYLES)}")
-    return STYLES[domain]
+    return domain_style(domain)
 
 
 def _check_hw(hw) -> tuple[int, int]:
@@ -831,7 +894,10 @@ def _shade(world, style, d, zbuf, prim, axis, centre, shift, nb, seed):
 
 def _seeds(domain: str, seed: int, split: str) -> tuple[np.random.Generator, np.random.Generator,
                                                          int]:
-    domain_index = DOMAINS.index(domain)
+    # Built-in domains keep their index; a derived one gets a stable index from its name (never one
+    # of the built-in ones', so it never re-renders their worlds).
+    domain_index = (DOMAINS.index(domain) if domain in DOMAINS
+                    else 1000 + zlib.crc32(domain.encode()) % 1_000_000)
     split_index = {"train": 0, "val": 1, "test": 2}.get(split)
     if split_index is None:
         raise UserError(f"unknown split {split!r} for the synthetic world; expected train/val/test")
@@ -867,7 +933,8 @@ def render_sequence(domain: str, num_frames: int, hw: tuple[int, int] | None = N
     """Renders a synthetic driving sequence.
 
     Args:
-      domain: "source" (Cityscapes-like), "target" (KITTI-360-like) or "dusk".
+      domain: "source" (Cityscapes-like), "target" (KITTI-360-like), "dusk", "midway" or a
+        domain expression (`domain_style`).
       num_frames: N >= 1.
       hw: (H, W); None for the domain's default size.
       seed: the world, trajectory and textures are a pure function of (domain, seed, split).
