@@ -34,8 +34,9 @@ from codeps_jax.data.sample import Sample
 from codeps_jax.errors import UserError
 
 __all__ = [
-    "DOMAINS", "DomainStyle", "STYLES", "STYLE_GROUPS", "domain_style", "default_hw", "domain_intrinsics", "render_sequence",
-    "true_geometry", "SyntheticSequence", "contact_sheet", "colorize_instance",
+    "DOMAINS", "DomainStyle", "STYLES", "STYLE_GROUPS", "domain_style", "default_hw",
+    "domain_intrinsics", "render_sequence", "true_geometry", "SyntheticSequence", "contact_sheet",
+    "colorize_instance",
 ]
 
 DOMAINS: tuple[str, ...] = ("source", "target", "dusk", "midway")
@@ -210,12 +211,12 @@ _BOX_EDGES = np.array([(0, 1), (2, 3), (4, 5), (6, 7), (0, 2), (1, 3), (4, 6), (
 
 def default_hw(domain: str) -> tuple[int, int]:
     """The default (H, W) of a domain's camera."""
-    return _style(domain).default_hw
+    return domain_style(domain).default_hw
 
 
 def domain_intrinsics(domain: str, hw: tuple[int, int]) -> np.ndarray:
     """(fx, fy, cx, cy) float32 [4] in pixels of an image of size ``hw`` for a domain's camera."""
-    style = _style(domain)
+    style = domain_style(domain)
     h, w = hw
     fx = style.fx_over_w * w
     return np.array([fx, fx, style.cx_frac * (w - 1), style.cy_frac * (h - 1)], np.float32)
@@ -282,10 +283,6 @@ def domain_style(domain: str) -> DomainStyle:
         donor = base(other)
         style = dataclasses.replace(style, **{f: getattr(donor, f) for f in STYLE_GROUPS[group]})
     return style
-
-
-def _style(domain: str) -> DomainStyle:
-    return domain_style(domain)
 
 
 def _check_hw(hw) -> tuple[int, int]:
@@ -911,7 +908,7 @@ class _Scene:
     """The deterministic world + trajectory of one (domain, num_frames, hw, seed, split)."""
 
     def __init__(self, domain: str, num_frames: int, hw, seed: int, split: str):
-        self.style = _style(domain)
+        self.style = domain_style(domain)
         if int(num_frames) < 1:
             raise UserError(f"num_frames must be >= 1, got {num_frames}")
         self.domain, self.num_frames, self.seed, self.split = domain, int(num_frames), int(seed), split
