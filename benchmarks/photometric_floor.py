@@ -29,6 +29,7 @@ import numpy as np
 from codeps_jax import metrics, steps
 from codeps_jax.checkpoint import load_model
 from codeps_jax.data import synthetic
+from codeps_jax.errors import UserError
 
 
 def abs_rel(pred: np.ndarray, gt: np.ndarray) -> float:
@@ -36,9 +37,18 @@ def abs_rel(pred: np.ndarray, gt: np.ndarray) -> float:
     return float(np.mean([metrics.depth_errors(p[..., 0], g)["abs_rel"] for p, g in zip(pred, gt)]))
 
 
+def _domain(text: str) -> str:
+    try:
+        synthetic.domain_style(text)
+    except UserError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    return text
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--domain", default="source", choices=synthetic.DOMAINS)
+    ap.add_argument("--domain", default="source", type=_domain,
+                    help="a synthetic domain or domain expression (source~target:0.25, ...)")
     ap.add_argument("--size", default="64,128", help="H,W of the rendered frames")
     ap.add_argument("--frames", type=int, default=60, help="length of the rendered sequence")
     ap.add_argument("--max-triplets", type=int, default=24)
