@@ -53,12 +53,15 @@ def main(argv=None) -> dict:
     ap.add_argument("--frames", type=int, default=60, help="length of the rendered sequence")
     ap.add_argument("--max-triplets", type=int, default=24)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--supersample", type=int, default=1,
+                    help="render with s x s rays per pixel (odd; 1: no anti-aliasing)")
     ap.add_argument("--checkpoint", action="append", default=[], help="a model directory (repeat)")
     ap.add_argument("--json", required=True)
     args = ap.parse_args(argv)
     h, w = (int(v) for v in args.size.split(","))
 
-    seq = synthetic.render_sequence(args.domain, args.frames, (h, w), seed=args.seed)
+    seq = synthetic.render_sequence(args.domain, args.frames, (h, w), seed=args.seed,
+                                    supersample=args.supersample)
     poses = seq["poses"]
     ts = [t for t in range(1, args.frames - 1)
           if np.linalg.norm(poses[t, :3, 3] - poses[t - 1, :3, 3]) > 0.2][:args.max_triplets]
@@ -79,13 +82,15 @@ def main(argv=None) -> dict:
         return float(loss(jnp.asarray(depth, jnp.float32), jnp.asarray(T, jnp.float32)))
 
     still = np.broadcast_to(np.eye(4, dtype=np.float32), gt_T.shape)
-    result = {"domain": args.domain, "size": [h, w], "triplets": len(ts), "truth": {
+    result = {"domain": args.domain, "size": [h, w], "supersample": args.supersample,
+              "triplets": len(ts), "truth": {
         "true_depth_true_pose": pe(gt_depth, gt_T),
         "depth_x1.5_true_pose": pe(gt_depth * 1.5, gt_T),
         "depth_/1.5_true_pose": pe(gt_depth / 1.5, gt_T),
         "plane_10m_true_pose": pe(np.full_like(gt_depth, 10.0), gt_T),
         "true_depth_no_motion": pe(gt_depth, still)}, "checkpoints": {}}
-    print(f"{args.domain} {h}x{w}, {len(ts)} triplets: photometric loss")
+    print(f"{args.domain} {h}x{w} (supersample {args.supersample}), {len(ts)} triplets: "
+          "photometric loss")
     for name, value in result["truth"].items():
         print(f"  {name:28s} {value:.4f}")
 

@@ -97,6 +97,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--layout", default="cityscapes", help="cityscapes | kitti360 | semkitti_dvps")
     p.add_argument("--split", default="train", help="split name for layouts that have one")
+    p.add_argument("--supersample", type=int, default=1,
+                   help="anti-aliasing: odd s, each pixel averages s x s rays (default 1: none)")
     p.add_argument("--out", required=True, help="dataset root to write")
 
     p = add("pretrain", "Pretrain on the labelled source domain; OUT becomes a model checkpoint.")
@@ -278,7 +280,7 @@ def cmd_render(args) -> int:
         raise UserError(f"--frames must be at least 3 (a triplet), got {args.frames}")
     out = _writable(args.out)
     render_to_layout(args.domain, args.frames, args.size, args.seed, args.layout, out,
-                     split=args.split)
+                     split=args.split, supersample=args.supersample)
     print(f"rendered {args.frames} {args.domain} frames to {out} ({args.layout} layout)")
     return 0
 

@@ -38,6 +38,7 @@ class DataConfig:
     height: int | None = None
     width: int | None = None
     seed: int = 0
+    supersample: int = 1  # synthetic only: s x s rays averaged per pixel (odd; 1: no anti-aliasing)
     intrinsics: tuple[float, float, float, float] | None = None
 
     @property

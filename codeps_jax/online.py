@@ -94,7 +94,7 @@ def open_data(cfg: DataConfig, cache_dir: str | None, *, stream: str | None = No
                             domain=cfg.domain or "stream")
     return open_dataset(cfg.kind, root=cfg.root, split=cfg.split, hw=cfg.hw, domain=cfg.domain,
                         num_frames=cfg.num_frames, seed=cfg.seed, intrinsics=cfg.intrinsics,
-                        sequence=cfg.sequence, cache_dir=cache_dir)
+                        sequence=cfg.sequence, supersample=cfg.supersample, cache_dir=cache_dir)
 
 
 def panoptic_targets(sample: Sample, config: Config) -> dict[str, np.ndarray]:

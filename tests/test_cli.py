@@ -170,6 +170,9 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path, pretrained):
     user_error(cli("render", "--domain", "source~target:2", "--out", tmp_path / "r"),
                "source~target:2")
     user_error(cli("render", "--layout", "coco", "--out", tmp_path / "r"), "coco")
+    user_error(cli("render", "--supersample", "2", "--out", tmp_path / "r"), "supersample")
+    user_error(cli("adapt", "--config", TINY, "--checkpoint", ckpt, "--out", tmp_path / "o",
+                   "--set", "target.supersample=0"), "supersample")
     user_error(cli("demo", "--config", tmp_path / "none.yaml", "--out", tmp_path / "d"), "none.yaml")
 
 

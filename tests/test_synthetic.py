@@ -120,6 +120,72 @@ def test_photometric_loss_is_lowest_at_the_true_depth_and_pose():
         assert true < 0.85 * value, (name, true, value)
 
 
+def test_supersampled_pixel_is_the_mean_of_its_sub_pixel_rays():
+    """Independent of the fine-grid interleaving in `_Scene.render`: nine renders at the image's
+    own size, each with the principal point shifted by a sub-pixel offset, averaged."""
+    s = 3
+    fine = synthetic._Scene("target", 4, (16, 40), 0, "train", supersample=s)
+    point = synthetic._Scene("target", 4, (16, 40), 0, "train", supersample=1)
+    t = 2
+    got = fine.render(t)
+    fx, fy, cx, cy = (float(v) for v in point.intrinsics)
+    offsets = (np.arange(s) - s // 2) / s
+    imgs = [synthetic._render_frame(point.world, point.style, np.array([fx, fy, cx - du, cy - dv]),
+                                    point.hw, point.poses[t], t, point.noise_seed)["rgb"]
+            for dv in offsets for du in offsets]
+    want = np.round(np.mean(imgs, 0) * 255.0)
+    assert np.abs(got["rgb"].astype(float) - want).max() <= 1.0   # float summation order only
+    assert (got["rgb"] == want).mean() > 0.99
+    centre = point.render(t)    # labels and depth are the centre ray's, the point render's
+    for k in ("depth", "semantic", "instance", "moving"):
+        np.testing.assert_array_equal(got[k], centre[k])
+    assert np.abs(got["rgb"].astype(float) - centre["rgb"]).mean() > 1.0   # it does filter
+    with pytest.raises(UserError, match="odd"):
+        synthetic._Scene("target", 4, (16, 40), 0, "train", supersample=2)
+
+
+def test_supersampled_dataset_has_its_own_identity_and_the_same_labels(tmp_path):
+    from codeps_jax.data.datasets import open_dataset
+
+    plain = open_dataset("synthetic", domain="source", num_frames=4, hw=(16, 32), seed=2,
+                         cache_dir=str(tmp_path))
+    aa = open_dataset("synthetic", domain="source", num_frames=4, hw=(16, 32), seed=2,
+                      supersample=3, cache_dir=str(tmp_path))
+    assert aa.name == plain.name + "-aa3"   # cached apart: the frames differ
+    a, b = plain[0], aa[0]
+    np.testing.assert_array_equal(a.semantic, b.semantic)
+    np.testing.assert_array_equal(a.depth, b.depth)
+    assert not np.array_equal(a.frames, b.frames)
+    again = open_dataset("synthetic", domain="source", num_frames=4, hw=(16, 32), seed=2,
+                         supersample=3, cache_dir=str(tmp_path))[0]    # from the cache file
+    np.testing.assert_array_equal(again.frames, b.frames)
+    with pytest.raises(UserError, match="synthetic data only"):
+        open_dataset("cityscapes", root=str(tmp_path), supersample=3)
+    for bad in (0, 2, -1, 1.5, True):
+        with pytest.raises(UserError, match="supersample"):
+            open_dataset("synthetic", num_frames=4, hw=(16, 32), supersample=bad)
+
+
+def test_supersampling_lowers_the_photometric_error_of_the_true_geometry():
+    """The point of the box filter: at small sizes, point-sampled texture aliases into noise that
+    changes from frame to frame; the filtered world warps onto itself better."""
+    def errors(supersample):
+        scene = synthetic._Scene("source", 8, (32, 64), 1, "train", supersample=supersample)
+        frames = [scene.render(t) for t in range(8)]
+        seq = {k: np.stack([f[k] for f in frames]) for k in frames[0]}
+        seq.update(intrinsics=scene.intrinsics, poses=scene.poses)
+        errs = [_warp_error(seq, t, t - 1)[0] for t in range(1, 8)
+                if np.linalg.norm(seq["poses"][t][:3, 3] - seq["poses"][t - 1][:3, 3]) > 0.3]
+        assert errs, "the camera should move"
+        return np.concatenate(errs)
+
+    point, filtered = errors(1), errors(3)
+    # measured: mean 3.6 -> 2.4 grey levels, 90th percentile 9.6 -> 6.0 (the median of the many
+    # smooth pixels is ~0.7 either way)
+    assert filtered.mean() < 0.8 * point.mean(), (filtered.mean(), point.mean())
+    assert np.percentile(filtered, 90) < 0.8 * np.percentile(point, 90)
+
+
 def test_stops_have_exactly_zero_motion_and_identical_frames():
     scene = synthetic._Scene("dusk", 300, (16, 48), 0, "train")
     steps = np.linalg.norm(np.diff(scene.poses[:, :3, 3], axis=0), axis=1)

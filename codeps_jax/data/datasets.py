@@ -6,7 +6,7 @@ import os
 
 from codeps_jax.data.loaders import CityscapesDataset, Kitti360Stream, SemKittiDvpsDataset
 from codeps_jax.data.streams import FolderStream, VideoStream
-from codeps_jax.data.synthetic import SyntheticSequence, domain_style
+from codeps_jax.data.synthetic import SyntheticSequence, check_supersample, domain_style
 from codeps_jax.errors import UserError
 
 __all__ = ["KINDS", "open_dataset"]
@@ -22,7 +22,7 @@ def _need_root(kind: str, root) -> str:
 
 def open_dataset(kind: str, *, root=None, split: str = "train", hw=None, domain=None,
                  num_frames=None, seed: int = 0, intrinsics=None, sequence=None,
-                 cache_dir=None):
+                 supersample: int = 1, cache_dir=None):
     """Builds a dataset or stream; every result has __len__, __getitem__ -> Sample and name.
 
     Labelled kinds (synthetic, cityscapes, kitti360, semkitti_dvps) also have
@@ -37,6 +37,7 @@ def open_dataset(kind: str, *, root=None, split: str = "train", hw=None, domain=
         "source~target:0.25"; see `synthetic.domain_style`; default "source").
       num_frames: synthetic sequence length (default 100).
       seed: synthetic world seed.
+      supersample: synthetic anti-aliasing, odd s >= 1 (s x s rays averaged per pixel; 1: none).
       intrinsics: (fx, fy, cx, cy) in pixels of the original images (folder, video; optional
         override for semkitti_dvps).
       sequence: KITTI-360 drive name (optional if the root holds exactly one drive) or the
@@ -49,7 +50,11 @@ def open_dataset(kind: str, *, root=None, split: str = "train", hw=None, domain=
         domain = "source" if domain is None else domain
         domain_style(domain)  # a UserError naming the domain and the accepted forms
         return SyntheticSequence(domain, 100 if num_frames is None else int(num_frames), hw,
-                                 seed, split, cache_dir=cache_dir)
+                                 seed, split, supersample=check_supersample(supersample),
+                                 cache_dir=cache_dir)
+    if supersample != 1:
+        raise UserError(f"supersample={supersample!r} applies to synthetic data only, not to "
+                        f"kind {kind!r}")
     if kind == "cityscapes":
         return CityscapesDataset(_need_root(kind, root), split, hw, cache_dir=cache_dir)
     if kind == "kitti360":

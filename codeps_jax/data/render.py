@@ -14,12 +14,13 @@ LAYOUTS = ("cityscapes", "kitti360", "semkitti_dvps")
 
 
 def render_to_layout(domain: str, num_frames: int, hw: tuple[int, int], seed: int, layout: str,
-                     out: Path, *, split: str = "train") -> dict:
+                     out: Path, *, split: str = "train", supersample: int = 1) -> dict:
     """Renders `num_frames` frames of `domain` (with a progress bar) and writes them as `layout`."""
     synthetic.domain_style(domain)  # a UserError naming the domain and the accepted forms
     if layout not in LAYOUTS:
         raise UserError(f"unknown layout {layout!r}; choose one of {', '.join(LAYOUTS)}")
-    seq = synthetic.SyntheticSequence(domain, num_frames, hw, seed=seed, split=split)
+    seq = synthetic.SyntheticSequence(domain, num_frames, hw, seed=seed, split=split,
+                                      supersample=synthetic.check_supersample(supersample))
     frames = [seq.frame(t) for t in tqdm(range(num_frames), desc=f"render {domain}",
                                          dynamic_ncols=True)]
     arrays = {k: np.stack([f[k] for f in frames])

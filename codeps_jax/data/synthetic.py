@@ -285,6 +285,15 @@ def domain_style(domain: str) -> DomainStyle:
     return style
 
 
+def check_supersample(value) -> int:
+    """The anti-aliasing factor of a synthetic render (rays per pixel side): an odd int >= 1."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1 \
+            or value % 2 == 0:
+        raise UserError(f"supersample must be an odd integer >= 1 (1: one ray per pixel, 3: 3x3 "
+                        f"rays averaged), got {value!r}")
+    return int(value)
+
+
 def _check_hw(hw) -> tuple[int, int]:
     try:
         h, w = (int(v) for v in hw)
@@ -880,8 +889,7 @@ def _shade(world, style, d, zbuf, prim, axis, centre, shift, nb, seed):
     grey = img.mean(-1, keepdims=True)
     img = grey + (img - grey) * f32(style.saturation)
     img = np.clip(img, 0.0, 1.0) ** f32(style.gamma)
-    rgb = np.round(img * 255.0).astype(np.uint8).reshape(h, w, 3)
-    return dict(rgb=rgb, depth=depth.astype(np.float32).reshape(h, w),
+    return dict(rgb=img.reshape(h, w, 3), depth=depth.astype(np.float32).reshape(h, w),
                 semantic=semantic.reshape(h, w), instance=instance.reshape(h, w),
                 moving=moving.reshape(h, w))
 
@@ -905,9 +913,18 @@ def _seeds(domain: str, seed: int, split: str) -> tuple[np.random.Generator, np.
 
 
 class _Scene:
-    """The deterministic world + trajectory of one (domain, num_frames, hw, seed, split)."""
+    """The deterministic world + trajectory of one (domain, num_frames, hw, seed, split).
 
-    def __init__(self, domain: str, num_frames: int, hw, seed: int, split: str):
+    With ``supersample`` = s > 1 a pixel's colour is the mean over s x s rays spread evenly over
+    its area (a box filter, as a sensor integrates light over the pixel): textures finer than a
+    pixel blur instead of aliasing into noise that changes from frame to frame (at 32x64 this
+    halves the photometric loss of the true geometry). s is odd, so one ray passes through the
+    pixel centre: depth, semantics, instances and the moving mask are that ray's, the same as
+    with s = 1 (one ray per pixel, the default).
+    """
+
+    def __init__(self, domain: str, num_frames: int, hw, seed: int, split: str,
+                 supersample: int = 1):
         self.style = domain_style(domain)
         if int(num_frames) < 1:
             raise UserError(f"num_frames must be >= 1, got {num_frames}")
@@ -918,15 +935,25 @@ class _Scene:
         z_end = float(self.poses[-1, 2, 3])
         self.world = _generate_world(self.style, -40.0, z_end + _FAR + 20.0, world_rng)
         self.intrinsics = domain_intrinsics(domain, self.hw)
-        self._rays = _camera_rays(self.intrinsics, self.hw)
+        self.supersample = s = check_supersample(supersample)
+        # Sub-pixel u' = s u + i (i = 0..s-1) is the ray through u + (i - s // 2) / s.
+        fx, fy, cx, cy = (float(v) for v in self.intrinsics)
+        self._k_fine = np.array([s * fx, s * fy, s * cx + s // 2, s * cy + s // 2])
+        self._hw_fine = (s * self.hw[0], s * self.hw[1])
+        self._rays = _camera_rays(self._k_fine, self._hw_fine)
 
     def render(self, t: int) -> dict:
-        return _render_frame(self.world, self.style, self.intrinsics, self.hw, self.poses[t], t,
-                             self.noise_seed, self._rays)
+        fine = _render_frame(self.world, self.style, self._k_fine, self._hw_fine, self.poses[t],
+                             t, self.noise_seed, self._rays)
+        (h, w), s, c = self.hw, self.supersample, self.supersample // 2
+        rgb = fine.pop("rgb").reshape(h, s, w, s, 3).mean((1, 3))
+        out = {k: v[c::s, c::s].copy() for k, v in fine.items()}
+        out["rgb"] = np.round(rgb * 255.0).astype(np.uint8)
+        return out
 
 
 def render_sequence(domain: str, num_frames: int, hw: tuple[int, int] | None = None,
-                    seed: int = 0, split: str = "train") -> dict:
+                    seed: int = 0, split: str = "train", supersample: int = 1) -> dict:
     """Renders a synthetic driving sequence.
 
     Args:
@@ -936,13 +963,14 @@ def render_sequence(domain: str, num_frames: int, hw: tuple[int, int] | None = N
       hw: (H, W); None for the domain's default size.
       seed: the world, trajectory and textures are a pure function of (domain, seed, split).
       split: "train", "val" or "test" (different worlds of the same domain).
+      supersample: odd s >= 1; each pixel's colour averages s x s rays over its area (`_Scene`).
     Returns:
       dict with rgb uint8 [N, H, W, 3], depth float32 [N, H, W] (z-depth in metres, 0 on sky),
       semantic uint8 [N, H, W] (our 14 classes), instance int32 [N, H, W] (class*1000 + k on
       things, 0 elsewhere), moving bool [N, H, W] (pixels of moving things), intrinsics float32
       [4] (fx, fy, cx, cy) in pixels, poses float32 [N, 4, 4] camera-to-world.
     """
-    scene = _Scene(domain, num_frames, hw, seed, split)
+    scene = _Scene(domain, num_frames, hw, seed, split, supersample)
     frames = [scene.render(t) for t in range(scene.num_frames)]
     out = {key: np.stack([f[key] for f in frames]) for key in frames[0]}
     out["intrinsics"] = scene.intrinsics.copy()
@@ -978,22 +1006,24 @@ class SyntheticSequence:
     rendered once and kept in an uncompressed ``.npz`` named after the dataset's identity.
 
     Attributes:
-      name: identity string ``synthetic-<domain>-<split>-s<seed>-n<N>-<H>x<W>``.
+      name: identity string ``synthetic-<domain>-<split>-s<seed>-n<N>-<H>x<W>`` (then
+        ``-aa<s>`` when supersampled).
       domain, split, seed, num_frames, hw: as given.
       intrinsics: (fx, fy, cx, cy) floats at ``hw``.
       poses: float32 [N, 4, 4] camera-to-world.
     """
 
     def __init__(self, domain: str, num_frames: int, hw: tuple[int, int] | None = None,
-                 seed: int = 0, split: str = "train", *, cache_dir: str | None = None,
-                 cache_frames: int = 32):
+                 seed: int = 0, split: str = "train", *, supersample: int = 1,
+                 cache_dir: str | None = None, cache_frames: int = 32):
         if int(num_frames) < 3:
             raise UserError(f"a synthetic sequence needs at least 3 frames, got {num_frames}")
-        self._scene = _Scene(domain, num_frames, hw, seed, split)
+        self._scene = _Scene(domain, num_frames, hw, seed, split, supersample)
         self.domain, self.split, self.seed = domain, split, int(seed)
         self.num_frames, self.hw = self._scene.num_frames, self._scene.hw
         self.name = (f"synthetic-{domain}-{split}-s{self.seed}-n{self.num_frames}-"
-                     f"{self.hw[0]}x{self.hw[1]}")
+                     f"{self.hw[0]}x{self.hw[1]}"
+                     + (f"-aa{supersample}" if supersample != 1 else ""))
         self.intrinsics = tuple(float(v) for v in self._scene.intrinsics)
         self.poses = self._scene.poses.astype(np.float32)
         self.cache_dir = cache_dir
