@@ -7,10 +7,12 @@ road. Camera frame: OpenCV (x right, y down, z forward); poses are camera-to-wor
 Rays of one frame share the camera centre, so each box is only tested against the pixels inside
 its projected screen rectangle; that keeps a frame at 128x256 near 10 ms on one core.
 
-Textures are solid noise and stripes keyed by world position (by object-local position for the
-moving things), lighting is Lambertian with a fixed sun plus ambient and distance haze; nothing is
-view dependent except the sky, so static surfaces keep their colour from frame to frame and the
-photometric warping assumption holds exactly up to resampling.
+One ray per pixel by default; ``supersample`` averages S x S rays over each pixel's area
+(anti-aliasing; labels stay the centre ray's). Textures are solid noise and stripes keyed by
+world position (by object-local position for the moving things), lighting is Lambertian with a
+fixed sun plus ambient and distance haze; nothing is view dependent except the sky, so static
+surfaces keep their colour from frame to frame and the photometric warping assumption holds
+exactly up to resampling.
 
 Ground truth per frame: RGB uint8, z-depth float32 metres (**0 on sky**, the "invalid" value of
 `Sample.depth`), semantics in our 14 classes, instances ``class * 1000 + k`` (k >= 1 is a track id
@@ -756,7 +758,11 @@ def _render_frame(world: _World, style: DomainStyle, k: np.ndarray, hw: tuple[in
 
 
 def _shade(world, style, d, zbuf, prim, axis, centre, shift, nb, seed):
-    """Colours the hit points (flat float32 arrays over all pixels; np.where, not masks)."""
+    """Colours the hit points (flat float32 arrays over all pixels; np.where, not masks).
+
+    Returns the frame's dict with rgb float32 [H, W, 3] in [0, 1] (after the tone curve, before
+    quantisation: `_Scene.render` averages the rays of a supersampled pixel first).
+    """
     h, w = prim.shape
     f32 = np.float32
     prim = prim.ravel()
