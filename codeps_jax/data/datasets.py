@@ -6,7 +6,7 @@ import os
 
 from codeps_jax.data.loaders import CityscapesDataset, Kitti360Stream, SemKittiDvpsDataset
 from codeps_jax.data.streams import FolderStream, VideoStream
-from codeps_jax.data.synthetic import SyntheticSequence, check_supersample, domain_style
+from codeps_jax.data.synthetic import SyntheticSequence, domain_style
 from codeps_jax.errors import UserError
 
 __all__ = ["KINDS", "open_dataset"]
@@ -50,8 +50,7 @@ def open_dataset(kind: str, *, root=None, split: str = "train", hw=None, domain=
         domain = "source" if domain is None else domain
         domain_style(domain)  # a UserError naming the domain and the accepted forms
         return SyntheticSequence(domain, 100 if num_frames is None else int(num_frames), hw,
-                                 seed, split, supersample=check_supersample(supersample),
-                                 cache_dir=cache_dir)
+                                 seed, split, supersample=supersample, cache_dir=cache_dir)
     if supersample != 1:
         raise UserError(f"supersample={supersample!r} applies to synthetic data only, not to "
                         f"kind {kind!r}")

@@ -20,7 +20,7 @@ def render_to_layout(domain: str, num_frames: int, hw: tuple[int, int], seed: in
     if layout not in LAYOUTS:
         raise UserError(f"unknown layout {layout!r}; choose one of {', '.join(LAYOUTS)}")
     seq = synthetic.SyntheticSequence(domain, num_frames, hw, seed=seed, split=split,
-                                      supersample=synthetic.check_supersample(supersample))
+                                      supersample=supersample)
     frames = [seq.frame(t) for t in tqdm(range(num_frames), desc=f"render {domain}",
                                          dynamic_ncols=True)]
     arrays = {k: np.stack([f[k] for f in frames])
