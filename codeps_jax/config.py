@@ -91,6 +91,10 @@ class PretrainWeights:
     center: float = 20.0
     offset: float = 0.1
     thing_mask: float = 0.5
+    # Not in the paper: L1 of log depth against the source's true depth and L1 of the relative
+    # poses against its true camera motion (sources that know them: the synthetic world).
+    depth_supervised: float = 0.0
+    pose_supervised: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,6 +103,10 @@ class PretrainConfig:
     batch_size: int = 6
     lr: float = 1e-4
     loss_weights: PretrainWeights = PretrainWeights()
+    # With loss_weights.depth_supervised / pose_supervised > 0: the number of first steps that
+    # use them (None: all). The remaining steps are the paper's pretraining, from a fresh
+    # optimizer state, so that the model adaptation starts from was last trained on its loss.
+    supervised_steps: int | None = None
     color_jitter: ColorJitterConfig = ColorJitterConfig()
     flip: bool = True
     log_every: int = 50
@@ -252,6 +260,12 @@ class Config:
             ("losses.semantic_loss.top_k", 0.0 < self.losses.semantic_loss.top_k <= 1.0),
             ("adapt.checkpoint_every", self.adapt.checkpoint_every >= 1),
             ("pretrain.batch_size", self.pretrain.batch_size >= 1),
+            ("pretrain.loss_weights.depth_supervised",
+             self.pretrain.loss_weights.depth_supervised >= 0),
+            ("pretrain.loss_weights.pose_supervised",
+             self.pretrain.loss_weights.pose_supervised >= 0),
+            ("pretrain.supervised_steps",
+             self.pretrain.supervised_steps is None or self.pretrain.supervised_steps >= 0),
             ("replay_buffer.target_size", self.replay_buffer.target_size >= 1),
             ("replay_buffer.source_size", self.replay_buffer.source_size >= 1),
         ]

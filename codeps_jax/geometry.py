@@ -107,6 +107,16 @@ class Intrinsics:
         return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
 
 
+def mirror_motion(T: jax.Array) -> jax.Array:
+    """Relative camera motion [..., 4, 4] of the left-right mirrored world: F T F, F = diag(-1, 1, 1, 1).
+
+    Pairs with `Intrinsics.flip_horizontal` and flipped images: a point X of the mirrored camera
+    is F X of the original one, so the mirrored motion maps F X to F T X.
+    """
+    f = jnp.asarray([-1.0, 1.0, 1.0, 1.0], T.dtype)
+    return T * f[:, None] * f[None, :]
+
+
 def _per_sample(field: jax.Array, batch: int, what: str) -> jax.Array:
     """Reshapes an intrinsics field of shape [] or [B] to broadcast against [B, H, W]."""
     field = jnp.asarray(field)

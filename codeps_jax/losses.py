@@ -323,3 +323,49 @@ def offset_loss(pred: jax.Array, target: jax.Array, weights: jax.Array, *, weigh
         )
     per_pixel = jnp.abs(pred.astype(jnp.float32) - target.astype(jnp.float32))
     return _weighted_mean(per_pixel, weights, weighted)
+
+
+def supervised_depth_loss(pred: jax.Array, target: jax.Array, *, min_depth: float = 0.1,
+                          max_depth: float = 100.0) -> jax.Array:
+    """Mean |log pred - log target| over the pixels with known depth (not in the paper).
+
+    An optional pretraining term for sources that carry true depth (the synthetic world): it gives
+    a network from random weights metric depth in the few hundred steps a CPU demo can afford,
+    where the photometric loss alone needs thousands (docs/synthetic_study.md). The target is
+    clipped to the network's range [min_depth, max_depth].
+
+    Args:
+      pred: [B, H, W, 1] predicted depth, metres (> 0).
+      target: [B, H, W] true depth, metres; 0 where unknown (sky).
+
+    Returns:
+      scalar float32 >= 0 (0 when no pixel has depth).
+    """
+    _check(pred, 4, 1, "supervised_depth_loss pred")
+    if target.shape != pred.shape[:3]:
+        raise ValueError(f"supervised_depth_loss: target must be {tuple(pred.shape[:3])}, "
+                         f"got {tuple(target.shape)}")
+    valid = (target > 0).astype(jnp.float32)
+    gt = jnp.clip(target.astype(jnp.float32), min_depth, max_depth)
+    err = jnp.abs(jnp.log(pred[..., 0].astype(jnp.float32)) - jnp.log(gt))
+    n = jnp.sum(valid)
+    return jnp.sum(err * valid) / jnp.where(n > 0, n, 1.0)
+
+
+def supervised_pose_loss(pred: jax.Array, target: jax.Array) -> jax.Array:
+    """Mean |pred - target| over the rotation and translation entries of relative poses (not in
+    the paper; the pose counterpart of `supervised_depth_loss`, for sources whose camera motion is
+    known).
+
+    Args:
+      pred, target: [B, 2, 4, 4] transforms from camera t to cameras t-1 and t+1 (translation in
+        metres).
+
+    Returns:
+      scalar float32 >= 0.
+    """
+    if pred.ndim != 4 or pred.shape[-2:] != (4, 4) or target.shape != pred.shape:
+        raise ValueError(f"supervised_pose_loss: pred and target must both be [B, 2, 4, 4], got "
+                         f"{tuple(pred.shape)} and {tuple(target.shape)}")
+    d = pred[..., :3, :].astype(jnp.float32) - target[..., :3, :].astype(jnp.float32)
+    return jnp.mean(jnp.abs(d))

@@ -44,7 +44,8 @@ def pretrain_settings(config: Config) -> steps.PretrainSettings:
     w = p.loss_weights
     return steps.PretrainSettings(
         w_depth_recon=w.depth_recon, w_depth_smooth=w.depth_smooth, w_semantic=w.semantic,
-        w_center=w.center, w_offset=w.offset, flip=p.flip,
+        w_center=w.center, w_offset=w.offset, w_depth_supervised=w.depth_supervised,
+        w_pose_supervised=w.pose_supervised, flip=p.flip,
         jitter=p.color_jitter,
         loss=loss_settings(config))
 
@@ -54,10 +55,21 @@ def training_example(sample, config: Config) -> dict[str, np.ndarray]:
     if sample.semantic is None:
         raise UserError(f"pretraining needs labelled source frames; {sample.name!r} has none")
     t = panoptic_targets(sample, config)
-    return {"frames": sample.frames, "k": np.asarray(sample.intrinsics, np.float32),
-            "semantic": sample.semantic, "semantic_weights": t["semantic_weights"],
-            "center": t["center"], "center_weights": t["center_weights"],
-            "offset": t["offset"], "offset_weights": t["offset_weights"]}
+    example = {"frames": sample.frames, "k": np.asarray(sample.intrinsics, np.float32),
+               "semantic": sample.semantic, "semantic_weights": t["semantic_weights"],
+               "center": t["center"], "center_weights": t["center_weights"],
+               "offset": t["offset"], "offset_weights": t["offset_weights"]}
+    if config.pretrain.loss_weights.depth_supervised > 0:
+        if sample.depth is None:
+            raise UserError(f"pretrain.loss_weights.depth_supervised > 0 needs source frames with "
+                            f"true depth; {sample.name!r} has none")
+        example["depth"] = np.asarray(sample.depth, np.float32)
+    if config.pretrain.loss_weights.pose_supervised > 0:
+        if sample.motion is None:
+            raise UserError(f"pretrain.loss_weights.pose_supervised > 0 needs source frames with "
+                            f"known camera motion; {sample.name!r} has none")
+        example["motion"] = np.asarray(sample.motion, np.float32)
+    return example
 
 
 def stack(examples: list[dict]) -> dict[str, np.ndarray]:
@@ -92,6 +104,11 @@ def pretrain(config: Config, out_dir: Path, *, dataset: Any = None, variables: d
     state = step.place_state(state)
     rng = np.random.default_rng(config.seed)
     bs = config.pretrain.batch_size
+    w = config.pretrain.loss_weights
+    supervised = w.depth_supervised > 0 or w.pose_supervised > 0
+    supervised_steps = config.pretrain.supervised_steps
+    if supervised_steps is None:
+        supervised_steps = config.pretrain.steps
     history = []
     t0 = time.perf_counter()
     bar = tqdm(range(config.pretrain.steps), desc="pretrain", dynamic_ncols=True,
@@ -107,7 +124,12 @@ def pretrain(config: Config, out_dir: Path, *, dataset: Any = None, variables: d
                 examples.append(training_example(resize_sample(dataset[i], hw), config))
             except BadFrameError as e:
                 log.warning("pretrain: skipping %s", e)
-        state, terms = step(state, step.shard_batch(stack(examples)))
+        batch = stack(examples)
+        if supervised:
+            batch["supervised"] = np.full((bs,), float(it < supervised_steps), np.float32)
+            if it == supervised_steps:  # the paper's pretraining from here, a fresh optimizer
+                state = step.place_state(state.replace(opt_state=tx.init(state.params)))
+        state, terms = step(state, step.shard_batch(batch))
         if it % config.pretrain.log_every == 0 or it == config.pretrain.steps - 1:
             terms = {k: float(v) for k, v in jax.device_get(terms).items()}
             history.append({"step": it, **terms})

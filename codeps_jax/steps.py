@@ -20,7 +20,7 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from codeps_jax import image_ops, losses, panoptic
+from codeps_jax import geometry, image_ops, losses, panoptic
 from codeps_jax.classes import IGNORE_LABEL, LABEL_DIVISOR, THING_IDS
 from codeps_jax.config import ColorJitterConfig as JitterSettings  # one definition of the jitter strengths
 from codeps_jax.geometry import Intrinsics
@@ -81,6 +81,8 @@ class PretrainSettings:
     w_semantic: float = 1.0
     w_center: float = 20.0
     w_offset: float = 0.1
+    w_depth_supervised: float = 0.0  # not in the paper: L1 of log depth where the source has it
+    w_pose_supervised: float = 0.0  # not in the paper: L1 of the relative poses (batch["motion"])
     flip: bool = True
     jitter: JitterSettings = JitterSettings()
     loss: LossSettings = LossSettings()
@@ -451,7 +453,11 @@ def pretrain_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoD
     Args:
       batch: dict with frames uint8 [B, 3, H, W, 3]; k float [B, 4]; semantic uint8 [B, H, W];
         semantic_weights, center_weights, offset_weights float [B, H, W]; center float
-        [B, H, W, 1]; offset float [B, H, W, 2] (y, x).
+        [B, H, W, 1]; offset float [B, H, W, 2] (y, x); with `w_depth_supervised` > 0 also depth
+        float [B, H, W] (metres, 0 where unknown), with `w_pose_supervised` > 0 motion float
+        [B, 2, 4, 4] (the true transforms from camera t to t-1 and t+1); with either > 0
+        supervised float [B] in {0, 1}, the batch's switch for both terms (one compile for the
+        steps with and without them).
     Returns:
       (new state, loss terms); every module is trained, BatchNorm in training mode.
     """
@@ -464,16 +470,23 @@ def pretrain_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoD
     sem = batch["semantic"].astype(jnp.int32)
     sem_w, center, center_w = batch["semantic_weights"], batch["center"], batch["center_weights"]
     offset, offset_w = batch["offset"], batch["offset_weights"]
+    supervised = s.w_depth_supervised > 0
+    gt_depth = batch["depth"] if supervised else jnp.zeros_like(sem_w)
+    pose_supervised = s.w_pose_supervised > 0
+    motion = batch["motion"] if pose_supervised else None
     if s.flip:  # each sample mirrored with probability 1/2, annotations and camera with it
         flip = jax.random.bernoulli(k_flip, 0.5, (b,))
-        f = image_ops.flip_horizontal(frames, maps=(center,), labels=(sem, sem_w, center_w, offset_w),
+        f = image_ops.flip_horizontal(frames, maps=(center,),
+                                      labels=(sem, sem_w, center_w, offset_w, gt_depth),
                                       offsets=offset, intrinsics=intrinsics(k))
         pick = lambda fa, a: jnp.where(flip.reshape((b,) + (1,) * (a.ndim - 1)), fa, a)
         frames = pick(f.images, frames)
         (center,) = (pick(f.maps[0], center),)
-        sem, sem_w, center_w, offset_w = (pick(x, y) for x, y in
-                                          zip(f.labels, (sem, sem_w, center_w, offset_w)))
+        sem, sem_w, center_w, offset_w, gt_depth = (
+            pick(x, y) for x, y in zip(f.labels, (sem, sem_w, center_w, offset_w, gt_depth)))
         offset = pick(f.offsets, offset)
+        if pose_supervised:
+            motion = pick(geometry.mirror_motion(motion), motion)
         k = k.at[:, 2].set(jnp.where(flip, f.intrinsics.cx, k[:, 2]))
     inputs = _jitter(k_jit, frames, s.jitter)
 
@@ -497,6 +510,14 @@ def pretrain_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoD
                  + s.w_center * lc + s.w_offset * lo)
         terms = {"loss": total, "photometric": pe, "smoothness": sm, "ce": ce, "center": lc,
                  "offset": lo}
+        if supervised:
+            sd = losses.supervised_depth_loss(depth, gt_depth)
+            total = total + s.w_depth_supervised * jnp.mean(batch["supervised"]) * sd
+            terms.update(loss=total, depth_supervised=sd)
+        if pose_supervised:
+            sp = losses.supervised_pose_loss(poses, motion)
+            total = total + s.w_pose_supervised * jnp.mean(batch["supervised"]) * sp
+            terms.update(loss=total, pose_supervised=sp)
         return total, (terms, stats)
 
     grads, (terms, new_stats) = jax.grad(loss_fn, has_aux=True)(state.params)

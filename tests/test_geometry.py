@@ -269,3 +269,24 @@ def test_warp_rejects_mismatched_shapes():
         geometry.warp_frame(jnp.ones((1, 4, 5, 3)), jnp.ones((1, 4, 6, 1)), K, jnp.eye(4)[None])
     with pytest.raises(ValueError, match="depth"):
         geometry.warp_frame(jnp.ones((1, 4, 5, 3)), jnp.ones((1, 4, 5, 2)), K, jnp.eye(4)[None])
+
+
+def test_mirrored_motion_warps_the_mirrored_frame_like_the_mirror_of_the_warp():
+    rng = np.random.default_rng(7)
+    image = rng.uniform(size=(2, 8, 12, 3)).astype(np.float32)
+    depth = rng.uniform(2.0, 10.0, size=(2, 8, 12, 1)).astype(np.float32)
+    T = _pose(rng, 2, angle=0.2, shift=1.0)
+    K = _camera(2)
+    warped, valid = geometry.warp_frame(image, depth, K, T)
+    m_warped, m_valid = geometry.warp_frame(image[:, :, ::-1], depth[:, :, ::-1],
+                                            K.flip_horizontal(12), geometry.mirror_motion(T))
+    np.testing.assert_allclose(m_warped, np.asarray(warped)[:, :, ::-1], atol=1e-4)
+    assert np.mean(np.asarray(m_valid) != np.asarray(valid)[:, :, ::-1]) < 0.02
+    # a rigid motion stays one, and mirroring twice is the identity
+    M = np.asarray(geometry.mirror_motion(T))
+    np.testing.assert_allclose(M[:, :3, :3] @ M[:, :3, :3].transpose(0, 2, 1),
+                               np.tile(np.eye(3), (2, 1, 1)), atol=1e-5)
+    np.testing.assert_allclose(np.linalg.det(M[:, :3, :3]), 1.0, atol=1e-5)
+    np.testing.assert_allclose(geometry.mirror_motion(M), T, atol=0)
+    # an identity-rotation mirror would be wrong: the test tells F T F from T
+    assert not np.allclose(M, T, atol=1e-3)

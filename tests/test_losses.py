@@ -382,3 +382,40 @@ def test_photometric_loss_is_non_negative_and_bounded(seed):
     # >= 0 up to the 1e-5 tie-break noise; each per-pixel error is <= 0.85 + 0.15 = 1, so the
     # scale-weighted average is <= mean(1, 1/2, 1/4).
     assert np.all(loss >= -1e-4) and np.all(loss <= (1 + 0.5 + 0.25) / 3 + 1e-4)
+
+
+@SETTINGS
+@given(st.integers(0, 2**31 - 1))
+def test_supervised_depth_loss_is_the_mean_log_ratio_over_known_pixels(seed):
+    rng = np.random.default_rng(seed)
+    target = rng.uniform(0.5, 60.0, size=(B, H, W)).astype(np.float32)
+    target[rng.uniform(size=target.shape) < 0.3] = 0.0  # sky: no depth
+    target[0, 0, 0] = 7.0  # at least one known pixel
+    pred = rng.uniform(0.1, 100.0, size=(B, H, W, 1)).astype(np.float32)
+    known = target > 0
+    expected = np.mean(np.abs(np.log(pred[..., 0][known]) - np.log(target[known])))
+    loss = jax.jit(losses.supervised_depth_loss)(pred, target)
+    np.testing.assert_allclose(float(loss), expected, rtol=1e-5)
+    # a uniform scale factor s costs exactly |log s|, whatever the unknown pixels hold
+    c = float(rng.uniform(-1.0, 1.0))
+    scaled = np.where(known[..., None], np.exp(c) * target[..., None], pred)
+    np.testing.assert_allclose(float(losses.supervised_depth_loss(scaled, target)), abs(c),
+                               rtol=1e-4, atol=1e-5)
+
+
+def test_supervised_depth_loss_without_known_pixels_is_zero_and_checks_shapes():
+    pred = np.ones((B, H, W, 1), np.float32)
+    assert float(losses.supervised_depth_loss(pred, np.zeros((B, H, W), np.float32))) == 0.0
+    with pytest.raises(ValueError, match="target must be"):
+        losses.supervised_depth_loss(pred, np.zeros((B, H, W, 1), np.float32))
+
+
+def test_supervised_pose_loss_known_answer_and_shapes():
+    rng = np.random.default_rng(0)
+    T = _poses(rng)
+    assert float(losses.supervised_pose_loss(T, T)) == 0.0
+    shifted = T.copy()
+    shifted[:, :, 0, 3] += 0.6  # 0.6 m sideways in every transform: 1 of 12 entries
+    np.testing.assert_allclose(float(losses.supervised_pose_loss(shifted, T)), 0.6 / 12, rtol=1e-5)
+    with pytest.raises(ValueError, match="supervised_pose_loss"):
+        losses.supervised_pose_loss(T[:, 0], T[:, 0])

@@ -289,3 +289,59 @@ def test_pretraining_two_host_devices_equals_one():
     # amplifies at this tiny batch (measured ~3e-3 relative); a missing gradient all-reduce or
     # per-device BatchNorm statistics would differ by O(1).
     assert result["relative_update_diff"] <= 2e-2
+
+
+def test_supervised_depth_term_follows_the_flip_and_is_learned():
+    """Left half near (2 m) and dark, right half far (50 m) and bright, in every sample.
+
+    With the depth target mirrored together with the image, a few steps fit it (the loss falls
+    well below its start); were the image flipped alone, half the flipped samples would ask for
+    the opposite depth at each position and the loss could not fall below |log 25| / 2 = 1.61.
+    """
+    h, w, b = 32, 64, 4
+    net = CoDEPSNet(encoder_depth=18, pose_encoder_depth=18)
+    variables = net.init(jax.random.PRNGKey(0), (h, w))
+    frames = np.full((b, 3, h, w, 3), 40, np.uint8)
+    frames[..., w // 2:, :] = 220
+    depth = np.full((b, h, w), 2.0, np.float32)
+    depth[..., w // 2:] = 50.0
+    depth[:, :4] = 0.0  # "sky": no depth, ignored
+    zeros = np.zeros((b, h, w), np.float32)
+    batch = {"frames": frames, "k": np.tile(K_S, (b, 1)), "semantic": np.zeros((b, h, w), np.uint8),
+             "semantic_weights": zeros, "center": zeros[..., None], "center_weights": zeros,
+             "offset": np.zeros((b, h, w, 2), np.float32), "offset_weights": zeros,
+             "depth": depth, "supervised": np.ones((b,), np.float32)}
+    settings = steps.PretrainSettings(
+        w_depth_recon=0.0, w_depth_smooth=0.0, w_semantic=0.0, w_center=0.0, w_offset=0.0,
+        w_depth_supervised=1.0, flip=True, jitter=steps.JitterSettings(0.0, 0.0, 0.0, 0.0))
+    tx = make_optimizer(1e-3)
+    state = create_train_state(variables, tx=tx, trainable=tuple(variables["params"]),
+                               key=jax.random.PRNGKey(3))
+    step = steps.make_pretrain_step(net, tx, settings, devices=jax.devices()[:1])
+    state = step.place_state(state)
+    history = []
+    for _ in range(30):
+        state, terms = step(state, step.shard_batch(batch))
+        history.append(float(terms["depth_supervised"]))
+    assert np.isfinite(history).all()
+    assert history[0] > 1.0  # the random init is far from both depths
+    assert min(history[-5:]) < 0.6, history
+    # switched off by the batch (the same compiled step): the term is measured, not weighed
+    state, terms = step(state, step.shard_batch(dict(batch, supervised=np.zeros((b,), np.float32))))
+    assert float(terms["loss"]) == 0.0 and float(terms["depth_supervised"]) > 0.0
+
+
+def test_supervised_pretraining_needs_true_depth_and_motion():
+    from codeps_jax.config import from_dict
+    from codeps_jax.data.sample import Sample
+    from codeps_jax.errors import UserError
+    from codeps_jax.pretrain import training_example
+
+    sample = Sample(frames=np.zeros((3, 8, 16, 3), np.uint8), intrinsics=(10.0, 10.0, 7.5, 3.5),
+                    semantic=np.zeros((8, 16), np.uint8), instance=np.zeros((8, 16), np.int32),
+                    name="city/0001")
+    assert "depth" not in training_example(sample, from_dict({}))
+    for weight, what in (("depth_supervised", "true depth"), ("pose_supervised", "camera motion")):
+        config = from_dict({"pretrain": {"loss_weights": {weight: 1.0}}})
+        with pytest.raises(UserError, match=f"{weight}.*{what}.*city/0001"):
+            training_example(sample, config)

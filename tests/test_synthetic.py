@@ -335,3 +335,19 @@ def test_derived_domains_render_their_own_worlds():
     # The style is used: the target's camera gives the target's intrinsics.
     k = synthetic.SyntheticSequence("source+target.camera", 3, (32, 128)).intrinsics
     np.testing.assert_allclose(k, synthetic.domain_intrinsics("target", (32, 128)))
+
+
+def test_sample_motion_is_the_true_relative_camera_motion():
+    ds = synthetic.SyntheticSequence("source", 6, (32, 64), seed=3)
+    seq = synthetic.render_sequence("source", 6, (32, 64), seed=3)
+    for i in range(len(ds)):
+        t, m = i + 1, ds[i].motion
+        np.testing.assert_allclose(m, synthetic.true_geometry(seq, [t])[1][0], atol=1e-6)
+        # the translations' lengths are the distances between the camera centres (closed form),
+        # and camera t's origin lands, in camera t-1, where world-to-camera t-1 puts centre t
+        c = seq["poses"][:, :3, 3].astype(np.float64)
+        np.testing.assert_allclose(np.linalg.norm(m[:, :3, 3], axis=1),
+                                   [np.linalg.norm(c[t] - c[t - 1]), np.linalg.norm(c[t] - c[t + 1])],
+                                   rtol=1e-5)
+        np.testing.assert_allclose(m[:, :3, :3] @ m[:, :3, :3].transpose(0, 2, 1),
+                                   np.tile(np.eye(3), (2, 1, 1)), atol=1e-5)

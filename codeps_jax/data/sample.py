@@ -18,6 +18,8 @@ class Sample:
       semantic: uint8 [H, W], our 14 classes, 255 void; None for an unlabeled frame.
       instance: int32 [H, W], class*1000 + k for thing pixels, 0 elsewhere; None if unknown.
       depth: float32 [H, W] metres, 0 where unknown; None if there is no depth ground truth.
+      motion: float32 [2, 4, 4] true transforms from camera t to cameras t-1 and t+1 (the T of
+        `losses.photometric_loss`); None where the camera motion is unknown (all real data).
       name: a stable identifier (file stem or "<sequence>/<index>"), used in logs and outputs.
       domain: the domain tag carried into the replay buffers ("source", "kitti360", ...).
     """
@@ -27,6 +29,7 @@ class Sample:
     semantic: np.ndarray | None = None
     instance: np.ndarray | None = None
     depth: np.ndarray | None = None
+    motion: np.ndarray | None = None
     name: str = ""
     domain: str = ""
 
@@ -41,6 +44,9 @@ class Sample:
             if value is not None and value.shape != hw:
                 raise ValueError(
                     f"sample {self.name!r}: {key} has shape {value.shape}, expected {hw}")
+        if self.motion is not None and self.motion.shape != (2, 4, 4):
+            raise ValueError(
+                f"sample {self.name!r}: motion has shape {self.motion.shape}, expected (2, 4, 4)")
         fx, fy, _, _ = self.intrinsics
         if not (np.isfinite(self.intrinsics).all() and fx > 0 and fy > 0):
             raise ValueError(f"sample {self.name!r}: invalid intrinsics {self.intrinsics}")

@@ -984,6 +984,13 @@ def render_sequence(domain: str, num_frames: int, hw: tuple[int, int] | None = N
     return out
 
 
+def relative_motion(poses: np.ndarray, t: int) -> np.ndarray:
+    """float32 [2, 4, 4]: transforms from camera t to cameras t-1 and t+1, of camera-to-world
+    `poses` [N, 4, 4] (`losses.photometric_loss`'s T; `Sample.motion`)."""
+    p = np.asarray(poses, np.float64)
+    return np.stack([np.linalg.inv(p[t - 1]) @ p[t], np.linalg.inv(p[t + 1]) @ p[t]]).astype(np.float32)
+
+
 def true_geometry(seq: dict, ts: Sequence[int],
                   sky_depth: float = 100.0) -> tuple[np.ndarray, np.ndarray]:
     """The renderer's geometry of frames ts in the form the photometric loss takes.
@@ -995,12 +1002,9 @@ def true_geometry(seq: dict, ts: Sequence[int],
       depth float32 [len(ts), H, W, 1] clipped to [0.1, sky_depth], and transforms float32
       [len(ts), 2, 4, 4] from camera t to cameras t-1 and t+1 (`losses.photometric_loss`'s T).
     """
-    poses = seq["poses"].astype(np.float64)
     depth = np.stack([seq["depth"][t] for t in ts])
     depth = np.where(depth > 0, depth, sky_depth).clip(0.1, sky_depth)[..., None].astype(np.float32)
-    T = np.stack([[np.linalg.inv(poses[t - 1]) @ poses[t], np.linalg.inv(poses[t + 1]) @ poses[t]]
-                  for t in ts]).astype(np.float32)
-    return depth, T
+    return depth, np.stack([relative_motion(seq["poses"], t) for t in ts])
 
 
 class SyntheticSequence:
@@ -1080,9 +1084,10 @@ class SyntheticSequence:
             raise IndexError(f"item {i} out of range for {self.name} ({n} items)")
         t = i % n + 1
         prev, cur, nxt = self.frame(t - 1), self.frame(t), self.frame(t + 1)
+        motion = relative_motion(self._scene.poses, t)
         return Sample(frames=np.stack([prev["rgb"], cur["rgb"], nxt["rgb"]]),
                       intrinsics=self.intrinsics, semantic=cur["semantic"],
-                      instance=cur["instance"], depth=cur["depth"],
+                      instance=cur["instance"], depth=cur["depth"], motion=motion,
                       name=f"{self.name}/{t:06d}", domain=self.domain)
 
     def class_pixel_counts(self) -> np.ndarray:
