@@ -40,9 +40,28 @@ def user_error(proc, *needles):
 def pretrained(tmp_path_factory):
     root = tmp_path_factory.mktemp("cli")
     cache = root / "cache"
+    # with the demo's warm start: the supervised depth and pose terms in the first 2 of 3 steps
     ok(cli("pretrain", "--config", TINY, "--set", f"cache_dir={cache}", "--set", "pretrain.steps=3",
-           "--out", root / "pretrained"))
+           *SUPERVISED, "--out", root / "pretrained"))
     return root, cache
+
+
+SUPERVISED = ("--set", "pretrain.loss_weights.depth_supervised=1", "--set",
+              "pretrain.loss_weights.pose_supervised=0.5", "--set", "pretrain.supervised_steps=2",
+              "--set", "pretrain.log_every=1")
+
+
+def test_pretraining_warm_start_weighs_the_supervised_terms_in_its_first_steps_only(pretrained):
+    root, _ = pretrained
+    history = json.loads((root / "pretrained" / "pretrain_log.json").read_text())["history"]
+    assert [h["step"] for h in history] == [0, 1, 2]
+    for h in history:
+        paper = (10 * h["photometric"] + 0.001 * h["smoothness"] + h["ce"] + 20 * h["center"]
+                 + 0.1 * h["offset"])
+        supervised = h["depth_supervised"] + 0.5 * h["pose_supervised"]
+        assert h["depth_supervised"] > 0 and h["pose_supervised"] > 0
+        expected = paper + (supervised if h["step"] < 2 else 0.0)
+        assert math.isclose(h["loss"], expected, rel_tol=1e-4), (h, expected)
 
 
 def _finite_or_none(v):

@@ -12,7 +12,7 @@ CONFIGS = sorted(Path(__file__).resolve().parent.parent.joinpath("configs").rglo
 
 def test_configs_are_shipped():
     names = {p.name for p in CONFIGS}
-    assert {"synthetic_tiny.yaml", "synthetic_demo.yaml", "cityscapes_pretrain.yaml",
+    assert {"synthetic_tiny.yaml", "synthetic_demo.yaml", "synthetic_kitti_32.yaml", "cityscapes_pretrain.yaml",
             "cityscapes_to_kitti360.yaml", "cityscapes_to_semkitti.yaml",
             "cityscapes_kitti360_semkitti.yaml", "only_source.yaml"} <= names
     assert packaged_config("synthetic_demo.yaml").is_file()
@@ -47,6 +47,9 @@ def test_paper_defaults_match_design():
     ({"adapt": {"trainable": {"encoder": 1}}}, "adapt.trainable.encoder"),
     ({"target": {"intrinsics": [1, 2, 3]}}, "target.intrinsics"),
     ({"adapt": {"mixing": {"confidence_threshold": 1.5}}}, "adapt.mixing.confidence_threshold"),
+    ({"pretrain": {"loss_weights": {"depth_supervised": -1}}}, "pretrain.loss_weights.depth_supervised"),
+    ({"pretrain": {"loss_weights": {"pose_supervised": -0.5}}}, "pretrain.loss_weights.pose_supervised"),
+    ({"pretrain": {"supervised_steps": -3}}, "pretrain.supervised_steps"),
 ])
 def test_bad_values_name_the_key(data, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
