@@ -82,7 +82,9 @@ def pretrain(config: Config, out_dir: Path, *, dataset: Any = None, variables: d
 
     `variables` (e.g. a loaded checkpoint: a pretraining to continue, converted weights) replace
     the random initialisation; they must fit the config's architecture. The optimizer starts
-    afresh either way.
+    afresh either way. With `pretrain.loss_weights.depth_supervised` / `pose_supervised` > 0 the
+    first `pretrain.supervised_steps` steps add those terms (the warm start, not in the paper);
+    the optimizer starts afresh again when they stop.
 
     Returns (net, variables). `out_dir` then holds `model/` + `architecture.json` (loadable by
     adapt / evaluate / predict), `config.yaml` and `pretrain_log.json` (loss per logged step).

@@ -470,8 +470,8 @@ def pretrain_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoD
     sem = batch["semantic"].astype(jnp.int32)
     sem_w, center, center_w = batch["semantic_weights"], batch["center"], batch["center_weights"]
     offset, offset_w = batch["offset"], batch["offset_weights"]
-    supervised = s.w_depth_supervised > 0
-    gt_depth = batch["depth"] if supervised else jnp.zeros_like(sem_w)
+    depth_supervised = s.w_depth_supervised > 0
+    gt_depth = batch["depth"] if depth_supervised else jnp.zeros_like(sem_w)
     pose_supervised = s.w_pose_supervised > 0
     motion = batch["motion"] if pose_supervised else None
     if s.flip:  # each sample mirrored with probability 1/2, annotations and camera with it
@@ -510,7 +510,7 @@ def pretrain_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoD
                  + s.w_center * lc + s.w_offset * lo)
         terms = {"loss": total, "photometric": pe, "smoothness": sm, "ce": ce, "center": lc,
                  "offset": lo}
-        if supervised:
+        if depth_supervised:
             sd = losses.supervised_depth_loss(depth, gt_depth)
             total = total + s.w_depth_supervised * jnp.mean(batch["supervised"]) * sd
             terms.update(loss=total, depth_supervised=sd)
