@@ -237,12 +237,16 @@ def _numpy_warp(image, depth, K, T):
     return warped, valid
 
 
-def test_warp_matches_brute_force_reprojection():
-    rng = np.random.default_rng(4)
+def _warp_scene(seed):
+    """A random neighbour image [2, 8, 12, 3], depth [2, 8, 12, 1], motion [2, 4, 4] and camera."""
+    rng = np.random.default_rng(seed)
     image = rng.uniform(size=(2, 8, 12, 3)).astype(np.float32)
     depth = rng.uniform(2.0, 10.0, size=(2, 8, 12, 1)).astype(np.float32)
-    T = _pose(rng, 2, angle=0.2, shift=1.0)
-    K = _camera(2)
+    return image, depth, _pose(rng, 2, angle=0.2, shift=1.0), _camera(2)
+
+
+def test_warp_matches_brute_force_reprojection():
+    image, depth, T, K = _warp_scene(4)
     expected, expected_valid = _numpy_warp(image, depth, K, T)
     warped, valid = _warp_jit(image, depth, K, T)
     np.testing.assert_allclose(warped, expected, atol=1e-4)
@@ -272,11 +276,7 @@ def test_warp_rejects_mismatched_shapes():
 
 
 def test_mirrored_motion_warps_the_mirrored_frame_like_the_mirror_of_the_warp():
-    rng = np.random.default_rng(7)
-    image = rng.uniform(size=(2, 8, 12, 3)).astype(np.float32)
-    depth = rng.uniform(2.0, 10.0, size=(2, 8, 12, 1)).astype(np.float32)
-    T = _pose(rng, 2, angle=0.2, shift=1.0)
-    K = _camera(2)
+    image, depth, T, K = _warp_scene(7)
     warped, valid = geometry.warp_frame(image, depth, K, T)
     m_warped, m_valid = geometry.warp_frame(image[:, :, ::-1], depth[:, :, ::-1],
                                             K.flip_horizontal(12), geometry.mirror_motion(T))
