@@ -1,10 +1,12 @@
-"""Training losses: photometric reconstruction (SSIM + L1, auto-masked), smoothness, bootstrapped CE, center/offset.
+"""Training losses: photometric reconstruction (SSIM + L1, auto-masked), smoothness, bootstrapped CE,
+center/offset, and the warm start's optional supervised depth and pose terms (not in the paper).
 
 Reduction policy: the depth losses (`photometric_loss`, `smoothness_loss`) return one value per
 sample, shape [B], so that the caller can weight batch slots (zero-weight slots, per-triplet
 averaging); the segmentation losses (`bootstrapped_cross_entropy`, `center_loss`, `offset_loss`)
-return scalars reduced over the whole batch exactly as documented on each function. Images are
-float32 in [0, 1] (SSIM's constants assume that range).
+and the supervised terms (`supervised_depth_loss`, `supervised_pose_loss`) return scalars reduced
+over the whole batch exactly as documented on each function. Images are float32 in [0, 1]
+(SSIM's constants assume that range).
 """
 
 from __future__ import annotations
