@@ -60,6 +60,13 @@ class ColorJitterConfig:
 class PhotometricConfig:
     num_scales: int = 5
     on_normalized: bool = False
+    # How the target, the neighbours and the depth are shrunk for scales 1.. (each directly from
+    # full resolution): "bilinear" (the release: torch F.interpolate, align_corners=False, no
+    # antialiasing) or "area" (box-filter averaging).
+    downscale: str = "bilinear"
+    # true (the release): the losses see the colour-jittered frames the networks see; false: the
+    # un-jittered frames (Monodepth2's convention).
+    jittered_targets: bool = True
 
 
 @dataclasses.dataclass(frozen=True)
@@ -211,6 +218,9 @@ class EvalConfig:
     top_k: int = 200
     exclude_classes: tuple[str, ...] = ()
     max_frames: int | None = None  # protocol 3: evaluate at most this many source-val frames
+    # PQ ground truth: "panopticapi" (crowd regions void) or "release" (the release's panoptic
+    # fusion of the ground-truth centre/offset maps).
+    panoptic_ground_truth: str = "panopticapi"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -243,6 +253,10 @@ class Config:
             ("model.encoder_depth", self.model.encoder_depth in (18, 34, 50, 101)),
             ("model.pose_encoder_depth", self.model.pose_encoder_depth in (18, 34)),
             ("adapt.mixing.mode", self.adapt.mixing.mode in ("cutmix", "classmix", "none")),
+            ("losses.photometric.downscale",
+             self.losses.photometric.downscale in ("bilinear", "area")),
+            ("eval.panoptic_ground_truth",
+             self.eval.panoptic_ground_truth in ("panopticapi", "release")),
             ("adapt.mixing.target_labels",
              self.adapt.mixing.target_labels in ("ema", "ground_truth")),
             ("adapt.mixing.confidence_threshold",

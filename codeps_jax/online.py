@@ -74,6 +74,8 @@ def loss_settings(config: Config) -> steps.LossSettings:
     return steps.LossSettings(
         num_scales=l.photometric.num_scales,
         photometric_on_normalized=l.photometric.on_normalized,
+        photometric_downscale=l.photometric.downscale,
+        jittered_targets=l.photometric.jittered_targets,
         top_k_fraction=l.semantic_loss.top_k,
         on_probabilities=l.semantic_loss.on_probabilities,
         instance_weighted=l.instance_loss.weighted,

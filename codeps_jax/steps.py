@@ -42,6 +42,8 @@ class PostProcessSettings:
 class LossSettings:
     num_scales: int = 5
     photometric_on_normalized: bool = False
+    photometric_downscale: str = "bilinear"  # bilinear (the release) | area
+    jittered_targets: bool = True  # the losses see the jittered frames (the release)
     top_k_fraction: float = 0.2
     on_probabilities: bool = False
     instance_weighted: bool = True
