@@ -86,13 +86,16 @@ def warp_to_camera(
     K_target: Intrinsics,
     K_source: Intrinsics,
     source_hw: tuple[int, int],
+    ignore_out_of_view: bool = True,
 ) -> tuple[jax.Array, jax.Array | None]:
     """Renders a target-camera image as the source camera would see it (paper Eq. 7).
 
     I'(p_s) = I<K_T K_S^-1 p_s> for every pixel p_s of the source image size (constant depth).
-    Images are sampled bilinearly, labels by nearest neighbour; pixels whose sampling position lies
-    outside the target image (`geometry.in_view`: [0, W-1] x [0, H-1] widened by 1e-3 px) get 0
-    (image) and 255 (labels).
+    Images are sampled bilinearly, labels by nearest neighbour. With `ignore_out_of_view`, pixels
+    whose sampling position lies outside the target image (`geometry.in_view`: [0, W-1] x [0, H-1]
+    widened by 1e-3 px) get 0 (image) and 255 (labels); without it they are what the release's
+    `grid_sample` gives: the image zero-padded (bilinear weights blend towards 0 within a pixel
+    of the border), the labels border-padded (the nearest edge pixel's label).
 
     Args:
       image: [B, Ht, Wt, C] float.
@@ -100,6 +103,7 @@ def warp_to_camera(
       K_target: intrinsics of `image`, fields [] or [B].
       K_source: intrinsics of the source camera at `source_hw`, fields [] or [B].
       source_hw: (Hs, Ws), static.
+      ignore_out_of_view: static; False reproduces the release's padding.
 
     Returns:
       image' [B, Hs, Ws, C] float32 and labels' [B, Hs, Ws] (labels' dtype) or None.
@@ -124,7 +128,7 @@ def warp_to_camera(
     y = per_sample(K_target.fy) * (grid[None, ..., 1] - per_sample(K_source.cy)) / per_sample(K_source.fy)
     coords = jnp.stack([x + per_sample(K_target.cx), y + per_sample(K_target.cy)], axis=-1)
     coords = jnp.broadcast_to(coords, (b, hs, ws, 2))
-    inside = in_view(coords, (ht, wt))
+    inside = in_view(coords, (ht, wt)) if ignore_out_of_view else True
     warped = jnp.where(inside, sample(image, coords, mode="bilinear", padding="zeros"), 0.0)
     if labels is None:
         return warped, None
@@ -362,11 +366,15 @@ def flip_horizontal(
 # --------------------------------------------------------------------------- mix masks
 
 
-def cutmix_mask(key: jax.Array, hw: tuple[int, int], *, rows: int = 2, cols: int = 4, num_cells: int = 2) -> jax.Array:
+def cutmix_mask(key: jax.Array, hw: tuple[int, int], *, rows: int = 2, cols: int = 4,
+                num_cells: int = 2, exact_cells: bool = True) -> jax.Array:
     """Grid cut-mix mask: `num_cells` distinct cells of a rows x cols grid, chosen from `key`.
 
-    Row r covers the pixel rows y with floor(y * rows / H) == r (likewise columns), so the cells
-    tile the image exactly for any H >= rows, W >= cols.
+    With `exact_cells`, row r covers the pixel rows y with floor(y * rows / H) == r (likewise
+    columns), so the cells tile the image exactly for any H >= rows, W >= cols. Without it, the
+    release's cells: with ch = H // rows, row r covers r*ch <= y < (r+1)*ch - 1 (an exclusive
+    bound used as an inclusive one: one pixel short at the bottom and the right of every cell, and
+    the H % rows last rows never pasted); likewise columns.
 
     Returns:
       bool [H, W], True on the chosen cells.
@@ -376,9 +384,20 @@ def cutmix_mask(key: jax.Array, hw: tuple[int, int], *, rows: int = 2, cols: int
         raise ValueError(f"cutmix_mask: a {rows}x{cols} grid does not fit an image of {h}x{w}")
     if not 1 <= num_cells <= rows * cols:
         raise ValueError(f"cutmix_mask: num_cells={num_cells} must be in [1, {rows * cols}]")
-    cell = (np.arange(h)[:, None] * rows // h) * cols + (np.arange(w)[None, :] * cols // w)
+    if exact_cells:
+        row, col = np.arange(h) * rows // h, np.arange(w) * cols // w
+    else:
+        row, col = _release_cells(h, rows), _release_cells(w, cols)
+    cell = np.where((row[:, None] < 0) | (col[None, :] < 0), -1, row[:, None] * cols + col[None, :])
     chosen = jax.random.choice(key, rows * cols, (num_cells,), replace=False)
     return jnp.any(jnp.asarray(cell)[..., None] == chosen, axis=-1)
+
+
+def _release_cells(n: int, parts: int) -> np.ndarray:
+    """int [n]: the release's cell index of each pixel along one axis, -1 where no cell covers it."""
+    size = n // parts
+    index = np.arange(n) // size
+    return np.where((np.arange(n) % size < size - 1) & (index < parts), index, -1)
 
 
 def classmix_mask(key: jax.Array, labels: jax.Array, *, num_classes: int = 14) -> jax.Array:

@@ -134,6 +134,34 @@ def test_warp_to_camera_matches_brute_force():
         image_ops.warp_to_camera(image, labels[:, :3], K_t, K_s, (hs, ws))
 
 
+def test_warp_to_camera_without_the_view_mask_is_the_releases_grid_sample():
+    """ignore_out_of_view=False: torch grid_sample (align_corners=True) with the release's padding:
+    zeros for the image (bilinear), border for the labels (nearest)."""
+    torch = pytest.importorskip("torch")
+    F = torch.nn.functional
+    rng = np.random.default_rng(5)
+    ht, wt, hs, ws = 8, 12, 7, 9
+    image = rng.uniform(size=(1, ht, wt, 3)).astype(np.float32)
+    labels = rng.integers(0, 14, size=(1, ht, wt)).astype(np.int32)
+    K_t = Intrinsics.from_values(10.0, 11.0, 5.3, 3.5)
+    K_s = Intrinsics.from_values(6.0, 6.5, 4.4, 3.2)
+    out, out_labels = image_ops.warp_to_camera(image, labels, K_t, K_s, (hs, ws),
+                                               ignore_out_of_view=False)
+    ys, xs = np.meshgrid(np.arange(hs), np.arange(ws), indexing="ij")
+    u = 10.0 * (xs - 4.4) / 6.0 + 5.3
+    v = 11.0 * (ys - 3.2) / 6.5 + 3.5
+    grid = torch.tensor(np.stack([u / (wt - 1), v / (ht - 1)], -1)[None] * 2 - 1)
+    ref = F.grid_sample(torch.tensor(image, dtype=torch.float64).permute(0, 3, 1, 2), grid,
+                        mode="bilinear", padding_mode="zeros", align_corners=True)
+    ref_labels = F.grid_sample(torch.tensor(labels[:, None], dtype=torch.float64), grid,
+                               mode="nearest", padding_mode="border", align_corners=True)
+    outside = (u < 0) | (u > wt - 1) | (v < 0) | (v > ht - 1)
+    assert outside.sum() > 0
+    np.testing.assert_allclose(out[0], ref[0].permute(1, 2, 0).numpy(), atol=1e-5)
+    np.testing.assert_array_equal(out_labels[0], ref_labels[0, 0].numpy())
+    assert not np.any(np.asarray(out_labels) == 255)
+
+
 # --------------------------------------------------------------------------- colour jitter
 # A numpy transcription of torchvision.transforms.functional (tensor backend, float images),
 # channel-first as torchvision writes it.
@@ -335,6 +363,29 @@ def test_cutmix_mask_is_random_and_validates():
         image_ops.cutmix_mask(jax.random.PRNGKey(0), (8, 16), num_cells=0)
     with pytest.raises(ValueError, match="grid"):
         image_ops.cutmix_mask(jax.random.PRNGKey(0), (1, 16))
+
+
+@pytest.mark.parametrize("hw,rows,cols", [((8, 16), 2, 4), ((13, 19), 2, 4), ((9, 10), 3, 3)])
+def test_cutmix_mask_release_cells_are_the_releases_slices(hw, rows, cols):
+    """exact_cells=False: the release's mask, msk[y0:y1, x0:x1] = 1 with y0 = r * (H // rows) and
+    y1 = (r + 1) * (H // rows) - 1 (likewise x), for the cells the exact mask chose with the key."""
+    torch = pytest.importorskip("torch")
+    h, w = hw
+    for seed in range(5):
+        key = jax.random.PRNGKey(seed)
+        exact = np.asarray(image_ops.cutmix_mask(key, hw, rows=rows, cols=cols, num_cells=2))
+        release = np.asarray(image_ops.cutmix_mask(key, hw, rows=rows, cols=cols, num_cells=2,
+                                                   exact_cells=False))
+        ch, cw = h // rows, w // cols
+        expected = torch.zeros((h, w), dtype=torch.bool)
+        for split_id in range(rows * cols):
+            r, c = split_id // cols, split_id % cols
+            y_edges = [-(-k * h // rows) for k in (r, r + 1)]
+            x_edges = [-(-k * w // cols) for k in (c, c + 1)]
+            if exact[y_edges[0]:y_edges[1], x_edges[0]:x_edges[1]].all():  # chosen by the key
+                expected[r * ch:(r + 1) * ch - 1, c * cw:(c + 1) * cw - 1] = True
+        np.testing.assert_array_equal(release, expected.numpy())
+        assert release.sum() == 2 * (ch - 1) * (cw - 1)
 
 
 _classmix = jax.jit(image_ops.classmix_mask, static_argnames="num_classes")
