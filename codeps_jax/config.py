@@ -171,6 +171,12 @@ class MixingConfig:
     # "ground_truth" (the stream's own labels: a diagnostic upper bound of the mixing, not an
     # online method; the target buffer then keeps each frame's labels too).
     target_labels: str = "ema"
+    # true: the cells tile the image exactly; false: the release's cells, one pixel short on the
+    # bottom and right (an exclusive bound used as an inclusive one).
+    exact_cells: bool = True
+    # true: pasted pixels that fall outside the target camera's view are ignored (label 255);
+    # false: the release's black pixels with border-padded labels.
+    ignore_out_of_view: bool = True
 
 
 @dataclasses.dataclass(frozen=True)
