@@ -1,7 +1,7 @@
 """How far trained depth and pose networks are from the photometric loss of the true geometry.
 
 Not a timing. On a synthetic sequence (whose renderer knows the depth and the camera poses) it
-prints the photometric loss (DESIGN §2, the adaptation's depth signal) of
+prints the photometric loss (the adaptation's depth signal) of
 
   - the true depth with the true poses (the floor the networks could reach), of the true depth
     scaled by 1.5 and 1/1.5, of a 10 m plane, and of no motion (what the loss must rank worse);

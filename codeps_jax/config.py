@@ -163,7 +163,7 @@ class MixingConfig:
     cols: int = 4
     num_cells: int = 2
     # Pseudo-labels of the pasted target pixels whose EMA confidence (max softmax) is below this
-    # are ignored (255). 0 = every pasted pixel counts, as in the release (DESIGN §2: weights 1).
+    # are ignored (255). 0 = every pasted pixel counts, as in the release (pixel weights 1).
     confidence_threshold: float = 0.0
     # Style transfer of each mix's source image to its target image (the paper's first step).
     histogram_matching: bool = True

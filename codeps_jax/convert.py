@@ -1,4 +1,4 @@
-"""Conversion of the official PyTorch CoDEPS weights (release format, DESIGN §4) to codeps_jax."""
+"""Conversion of the official PyTorch CoDEPS weights (the release's checkpoint format) to codeps_jax."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """Plain-PyTorch reference of the CoDEPS release network (no torchvision), used only by tests.
 
 Module attributes are named so that each module's state_dict() yields exactly the keys of the
-official checkpoint (DESIGN.md §4). Forward passes compute what the release computes, NCHW.
+official checkpoint (`cityscapes_pretrain.pth`). Forward passes compute what the release computes, NCHW.
 """
 
 from __future__ import annotations
