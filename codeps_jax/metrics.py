@@ -37,14 +37,17 @@ DEPTH_METRICS: tuple[str, ...] = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1",
 # --------------------------------------------------------------------------------------------------
 
 
-def _masked_median(values: jax.Array, mask: jax.Array) -> jax.Array:
-    """np.median of ``values[mask]`` with static shapes (NaN when the mask is empty)."""
+def _masked_lower_median(values: jax.Array, mask: jax.Array) -> jax.Array:
+    """torch.median of ``values[mask]`` with static shapes: the lower middle value for an even count.
+
+    Masked-out values become +inf and sort last, so the median is element (count - 1) // 2 of the
+    sorted array. NaN when the mask is empty.
+    """
     flat = jnp.where(mask, values, jnp.inf).reshape(-1)
     ordered = jnp.sort(flat)
     count = jnp.sum(mask)
-    low = ordered[jnp.clip((count - 1) // 2, 0, flat.size - 1)]
-    high = ordered[jnp.clip(count // 2, 0, flat.size - 1)]
-    return jnp.where(count > 0, 0.5 * (low + high), jnp.nan)
+    lower = ordered[jnp.clip((count - 1) // 2, 0, flat.size - 1)]
+    return jnp.where(count > 0, lower, jnp.nan)
 
 
 def depth_errors(
@@ -55,16 +58,18 @@ def depth_errors(
     max_depth: float = 80.0,
     median_scaling: bool = True,
 ) -> dict[str, jax.Array]:
-    """The seven standard depth metrics of one image (Eigen et al., as in Monodepth2).
+    """The seven standard depth metrics of one image (Eigen et al.), following the CoDEPS release.
 
-    Valid pixels have ``min_depth <= gt <= max_depth``. With ``median_scaling`` the prediction is
-    multiplied by median(gt) / median(pred) over the valid pixels; it is then clamped to
-    [min_depth, max_depth]. Jittable (masks, no boolean indexing); vmap it for a batch.
+    Valid pixels have ``gt > 0`` (no range mask, no crop). With ``median_scaling`` the prediction is
+    multiplied by median(gt) / median(pred) over the valid pixels, each the *lower* middle value for
+    an even count (torch.median); then both the ground truth and the prediction are clamped to
+    [min_depth, max_depth] and every valid pixel enters the means. Jittable (masks, no boolean
+    indexing); vmap it for a batch.
 
     Args:
       pred: [H, W] predicted depth in metres (> 0).
-      gt: [H, W] ground-truth depth in metres; anything outside the range (e.g. 0) is invalid.
-      min_depth, max_depth: evaluation range.
+      gt: [H, W] ground-truth depth in metres; pixels with gt <= 0 are invalid.
+      min_depth, max_depth: the range both maps are clamped to after the scaling.
       median_scaling: apply per-image median scaling.
 
     Returns:
@@ -85,9 +90,10 @@ def depth_errors(
 def _depth_errors(pred, gt, min_depth, max_depth, median_scaling):
     pred = pred.astype(jnp.float32)
     gt = gt.astype(jnp.float32)
-    mask = (gt >= min_depth) & (gt <= max_depth)
+    mask = gt > 0
     if median_scaling:
-        pred = pred * (_masked_median(gt, mask) / _masked_median(pred, mask))
+        pred = pred * (_masked_lower_median(gt, mask) / _masked_lower_median(pred, mask))
+    gt = jnp.clip(gt, min_depth, max_depth)
     pred = jnp.clip(pred, min_depth, max_depth)
     safe_gt = jnp.where(mask, gt, 1.0)
     safe_pred = jnp.where(mask, pred, 1.0)

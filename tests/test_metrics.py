@@ -19,41 +19,57 @@ NUM_CLASSES = 5
 # --------------------------------------------------------------------------------------------------
 
 
-def _numpy_depth_errors(pred, gt, min_depth, max_depth, median_scaling):
-    """Monodepth2's evaluate_depth.py with boolean indexing."""
-    mask = (gt >= min_depth) & (gt <= max_depth)
-    pred, gt = pred[mask].astype(np.float64), gt[mask].astype(np.float64)
+def _torch():
+    return pytest.importorskip("torch")
+
+
+def _torch_release_depth_errors(pred, gt, min_depth=0.1, max_depth=80.0, median_scaling=True):
+    """The release's rule with torch ops: valid = gt > 0; pred *= median(gt) / median(pred) with
+    torch.median (lower middle value); then clamp both maps; means over all valid pixels."""
+    torch = _torch()
+    pred, gt = torch.as_tensor(np.asarray(pred, np.float32)), torch.as_tensor(np.asarray(gt, np.float32))
+    valid = gt > 0
+    g, p = gt[valid], pred[valid]
     if median_scaling:
-        pred = pred * np.median(gt) / np.median(pred)
-    pred = np.clip(pred, min_depth, max_depth)
-    thresh = np.maximum(gt / pred, pred / gt)
-    return {
-        "abs_rel": np.mean(np.abs(gt - pred) / gt),
-        "sq_rel": np.mean((gt - pred) ** 2 / gt),
-        "rmse": np.sqrt(np.mean((gt - pred) ** 2)),
-        "rmse_log": np.sqrt(np.mean((np.log(gt) - np.log(pred)) ** 2)),
-        "a1": np.mean(thresh < 1.25),
-        "a2": np.mean(thresh < 1.25**2),
-        "a3": np.mean(thresh < 1.25**3),
+        p = p * (torch.median(g) / torch.median(p))
+    g, p = torch.clamp(g, min_depth, max_depth), torch.clamp(p, min_depth, max_depth)
+    ratio = torch.maximum(g / p, p / g)
+    out = {
+        "abs_rel": torch.mean(torch.abs(g - p) / g),
+        "sq_rel": torch.mean((g - p) ** 2 / g),
+        "rmse": torch.sqrt(torch.mean((g - p) ** 2)),
+        "rmse_log": torch.sqrt(torch.mean((torch.log(g) - torch.log(p)) ** 2)),
+        "a1": (ratio < 1.25).float().mean(),
+        "a2": (ratio < 1.25**2).float().mean(),
+        "a3": (ratio < 1.25**3).float().mean(),
     }
+    return {k: float(v) for k, v in out.items()}
+
+
+def _release_like_depth(rng, size, num_valid):
+    """gt with zeros (invalid), values below 0.1 and above 80 among the valid; pred that leaves
+    [0.1, 80] after the scaling."""
+    gt = rng.uniform(0.5, 79, size).astype(np.float32)
+    flat = gt.reshape(-1)
+    order = rng.permutation(gt.size)
+    flat[order[num_valid:]] = 0.0
+    flat[order[:3]] = (0.03, 85.0, 120.0)  # valid, but clamped
+    pred = (gt * rng.uniform(0.3, 2.0, size) + 0.01).astype(np.float32)
+    pred[0, 0], pred[-1, -1] = 500.0, 1e-3  # clamped after the scaling
+    assert np.sum(gt > 0) == num_valid
+    return pred, gt
 
 
 @pytest.mark.parametrize("median_scaling", [True, False])
-@pytest.mark.parametrize("size, num_valid", [((6, 7), 31), ((5, 8), 28)])  # odd and even counts
-def test_depth_errors_match_numpy(median_scaling, size, num_valid):
+@pytest.mark.parametrize("size, num_valid", [((6, 7), 31), ((5, 8), 28), ((9, 12), 64)])
+def test_depth_errors_match_the_release_rule_in_torch(median_scaling, size, num_valid):
     rng = np.random.default_rng(size[0] + median_scaling)
-    gt = rng.uniform(0.5, 79, size).astype(np.float32)
-    invalid = rng.permutation(gt.size)[: gt.size - num_valid]
-    gt.reshape(-1)[invalid[::2]] = 0.0
-    gt.reshape(-1)[invalid[1::2]] = 85.0  # above max_depth
-    pred = (gt * rng.uniform(0.3, 2.0, size) + 0.01).astype(np.float32)
-    pred[0, 0] = 200.0  # gets clamped
-    assert np.sum((gt >= 0.1) & (gt <= 80)) == num_valid
-    expected = _numpy_depth_errors(pred, gt, 0.1, 80.0, median_scaling)
+    pred, gt = _release_like_depth(rng, size, num_valid)
+    expected = _torch_release_depth_errors(pred, gt, median_scaling=median_scaling)
     got = metrics.depth_errors(jnp.asarray(pred), jnp.asarray(gt), median_scaling=median_scaling)
     assert set(got) == set(metrics.DEPTH_METRICS)
     for name in metrics.DEPTH_METRICS:
-        np.testing.assert_allclose(float(got[name]), expected[name], rtol=1e-5, err_msg=name)
+        np.testing.assert_allclose(float(got[name]), expected[name], rtol=2e-5, err_msg=name)
     with jax.disable_jit():
         eager = metrics.depth_errors(
             jnp.asarray(pred), jnp.asarray(gt), median_scaling=median_scaling
@@ -65,14 +81,54 @@ def test_depth_errors_match_numpy(median_scaling, size, num_valid):
         np.testing.assert_allclose(float(jitted[name]), float(got[name]), rtol=1e-6)
 
 
+def test_median_scaling_uses_the_lower_middle_value_and_clamps_the_ground_truth():
+    # Even count with distinct middles: torch.median takes the lower one, np.median their mean.
+    torch = _torch()
+    gt = np.array([[0.0, 2.0, 4.0, 6.0, 90.0]], np.float32)
+    pred = np.array([[7.0, 1.0, 1.0, 3.0, 5.0]], np.float32)
+    assert float(torch.median(torch.tensor([2.0, 4.0, 6.0, 90.0]))) == 4.0  # the lower middle
+    got = metrics.depth_errors(jnp.asarray(pred), jnp.asarray(gt))
+    expected = _torch_release_depth_errors(pred, gt)
+    for name in metrics.DEPTH_METRICS:
+        np.testing.assert_allclose(float(got[name]), expected[name], rtol=1e-6, err_msg=name)
+    # By hand: ratio 4 / 1 = 4, pred [4, 4, 12, 20], gt clamped to [2, 4, 6, 80].
+    g, p = np.array([2.0, 4.0, 6.0, 80.0]), np.array([4.0, 4.0, 12.0, 20.0])
+    assert float(got["abs_rel"]) == pytest.approx(np.mean(np.abs(g - p) / g), rel=1e-6)
+    assert float(got["rmse"]) == pytest.approx(np.sqrt(np.mean((g - p) ** 2)), rel=1e-6)
+    # The mean of the middles (np.median) and an unclamped ground truth both give other numbers.
+    mean_middle = pred[gt > 0] * (np.median(gt[gt > 0]) / np.median(pred[gt > 0]))
+    assert not np.isclose(float(got["abs_rel"]), np.mean(np.abs(g - mean_middle) / g), rtol=1e-3)
+    unclamped = gt[gt > 0]
+    assert not np.isclose(float(got["abs_rel"]), np.mean(np.abs(unclamped - p) / unclamped), rtol=1e-3)
+
+
+@pytest.mark.parametrize("count", [1, 2, 7, 8, 40])
+def test_masked_lower_median_is_torch_median(count):
+    torch = _torch()
+    rng = np.random.default_rng(count)
+    values = rng.integers(0, 6, (6, 8)).astype(np.float32)  # ties
+    mask = np.zeros(values.size, bool)
+    mask[rng.permutation(values.size)[:count]] = True
+    mask = mask.reshape(values.shape)
+    got = metrics._masked_lower_median(jnp.asarray(values), jnp.asarray(mask))
+    assert float(got) == float(torch.median(torch.as_tensor(values[mask])))
+    assert np.isnan(float(metrics._masked_lower_median(jnp.asarray(values), jnp.zeros_like(mask))))
+
+
 def test_median_scaling_removes_a_global_scale():
-    gt = np.random.default_rng(0).uniform(1, 70, (8, 9)).astype(np.float32)
+    rng = np.random.default_rng(0)
+    gt = rng.uniform(1, 70, (8, 9)).astype(np.float32)
+    gt[rng.random(gt.shape) < 0.3] = 0.0  # invalid
+    gt[0, :3] = (0.05, 95.0, 150.0)  # valid, outside [0.1, 80]: both maps clamp alike
     got = metrics.depth_errors(jnp.asarray(gt * 0.37), jnp.asarray(gt))
     assert float(got["abs_rel"]) == pytest.approx(0.0, abs=1e-6)
     assert float(got["rmse"]) == pytest.approx(0.0, abs=1e-4)
+    assert float(got["rmse_log"]) == pytest.approx(0.0, abs=1e-5)
     assert float(got["a1"]) == 1.0
     unscaled = metrics.depth_errors(jnp.asarray(gt * 0.37), jnp.asarray(gt), median_scaling=False)
-    assert float(unscaled["abs_rel"]) == pytest.approx(0.63, rel=1e-3)
+    g = np.clip(gt[gt > 0], 0.1, 80.0)
+    p = np.clip(0.37 * gt[gt > 0], 0.1, 80.0)
+    assert float(unscaled["abs_rel"]) == pytest.approx(np.mean(np.abs(g - p) / g), rel=1e-5)
 
 
 def test_depth_accumulator_means_over_images_and_round_trips():
@@ -83,7 +139,7 @@ def test_depth_accumulator_means_over_images_and_round_trips():
     batched = jax.vmap(metrics.depth_errors)(jnp.asarray(preds), jnp.asarray(gts))
     acc = metrics.DepthAccumulator()
     acc.update(batched)
-    per_image = [_numpy_depth_errors(p, g, 0.1, 80.0, True) for p, g in zip(preds[:2], gts[:2])]
+    per_image = [metrics.depth_errors(jnp.asarray(p), jnp.asarray(g)) for p, g in zip(preds[:2], gts[:2])]
     result = acc.result()
     assert result["count"] == 2 and acc.skipped == 1
     for name in metrics.DEPTH_METRICS:
