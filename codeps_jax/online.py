@@ -135,11 +135,18 @@ def check_size(hw: tuple[int, int], what: str) -> None:
 
 
 class ProtocolMetrics:
-    """Accumulates semantic IoU, PQ and depth errors of one protocol, checkpointable."""
+    """Accumulates semantic IoU, PQ and depth errors of one protocol, checkpointable.
 
-    def __init__(self, exclude: tuple[int, ...] = (), min_depth=0.1, max_depth=80.0):
+    With ``depth_labelled_only`` depth is averaged over the frames with a semantic label only (the
+    evaluation sets of protocols 2 and 3 consist of the labelled frames); otherwise over every frame
+    with depth (protocol 1 scores the whole online stream).
+    """
+
+    def __init__(self, exclude: tuple[int, ...] = (), min_depth=0.1, max_depth=80.0, *,
+                 depth_labelled_only: bool = False):
         self.exclude = exclude
         self.min_depth, self.max_depth = min_depth, max_depth
+        self.depth_labelled_only = depth_labelled_only
         self.semantic = SemanticAccumulator(NUM_CLASSES, exclude=exclude)
         self.panoptic = PanopticAccumulator(NUM_CLASSES, THING_IDS, exclude=exclude)
         self.depth = DepthAccumulator()
@@ -152,7 +159,8 @@ class ProtocolMetrics:
             self.labelled += 1
             self.semantic.update(pred["semantic"], sample.semantic)
             self.panoptic.update(pred["panoptic"], gt_panoptic(sample.semantic, sample.instance))
-        if sample.depth is not None and np.any(sample.depth > 0):
+        depth_counts = sample.semantic is not None or not self.depth_labelled_only
+        if depth_counts and sample.depth is not None and np.any(sample.depth > 0):
             errs = _depth_errors(pred["depth"], sample.depth, self.min_depth, self.max_depth)
             self.depth.update(jax.device_get(errs))
 
@@ -214,9 +222,14 @@ def make_predict(net: CoDEPSNet, config: Config) -> Callable:
 def evaluate(net: CoDEPSNet, params: dict, batch_stats: dict, dataset: Any, config: Config, *,
              indices: Iterable[int] | None = None, predict_fn: Callable | None = None,
              desc: str = "evaluate", skipped: list | None = None) -> dict:
-    """Metrics of a frozen model (EMA params) over `dataset[indices]`; bad frames are skipped."""
+    """Metrics of a frozen model (EMA params) over `dataset[indices]`; bad frames are skipped.
+
+    Depth is averaged over the labelled frames only (the release evaluates protocols 2 and 3 on the
+    frames that have a semantic label); semantics and PQ are over the labelled frames anyway.
+    """
     predict_fn = predict_fn or make_predict(net, config)
-    acc = ProtocolMetrics(exclude_ids(config), config.eval.min_depth, config.eval.max_depth)
+    acc = ProtocolMetrics(exclude_ids(config), config.eval.min_depth, config.eval.max_depth,
+                          depth_labelled_only=True)
     indices = list(range(len(dataset))) if indices is None else list(indices)
     for i in tqdm(indices, desc=desc, leave=False, dynamic_ncols=True):
         try:
