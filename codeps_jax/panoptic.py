@@ -48,9 +48,11 @@ def instance_targets(
     """Panoptic-DeepLab training targets for the centre, offset and semantic losses.
 
     An instance is a value ``v >= label_divisor`` of ``instance`` whose class ``v // label_divisor``
-    is in ``thing_ids``; values below ``label_divisor`` mean "no instance". As in Panoptic-DeepLab's
-    ``PanopticTargetGenerator``, each instance contributes a Gaussian (peak 1 at its mean pixel
-    truncated to integers, cut off at ±(3σ+1) px) and the heatmap is the maximum over instances.
+    is in ``thing_ids``; values below ``label_divisor`` mean "no instance" (crowd regions). Each
+    instance contributes a Gaussian, cut off at ±(3σ+1) px, whose peak 1 sits at its mean pixel
+    rounded to the nearest integer, halves to even (``np.round``), as in the CoDEPS release
+    (Panoptic-DeepLab's ``PanopticTargetGenerator`` truncates instead); the heatmap is the maximum
+    over instances. The offsets point to the unrounded mean pixel.
 
     Args:
       semantic: [H, W] integer class map (``ignore_label`` = void).
@@ -99,7 +101,7 @@ def instance_targets(
         offset[ys, xs, 0] = cy - ys
         offset[ys, xs, 1] = cx - xs
         offset_weights[ys, xs] = 1.0
-        py, px = int(cy), int(cx)
+        py, px = int(np.round(cy)), int(np.round(cx))
         y0, y1 = max(0, py - radius), min(height, py + radius + 1)
         x0, x1 = max(0, px - radius), min(width, px + radius + 1)
         gy = np.arange(y0, y1, dtype=np.float64)[:, None] - py

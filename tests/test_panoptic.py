@@ -1,6 +1,7 @@
 """Tests for codeps_jax.panoptic: instance targets and the jitted panoptic post-processing."""
 
 import itertools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -41,11 +42,11 @@ def test_instance_targets_known_answers():
     assert t["center"].shape == (32, 40, 1) and t["center"].dtype == np.float32
     assert t["offset"].shape == (32, 40, 2) and t["offset"].dtype == np.float32
     center = t["center"][..., 0]
-    # Car: mean pixel (6.5, 9.5) -> peak at (6, 9); person: (23.5, 29) -> (23, 29).
-    assert center[6, 9] == 1.0 and center[23, 29] == 1.0
-    np.testing.assert_allclose(center[6, 11], np.exp(-4 / 8), rtol=1e-6)
-    np.testing.assert_allclose(center[8, 10], np.exp(-5 / 8), rtol=1e-6)
-    assert center[6, 9 + 8] == 0.0  # beyond 3 sigma + 1 = 7 px
+    # Car: mean pixel (6.5, 9.5) -> peak at (6, 10); person: (23.5, 29) -> (24, 29) (halves to even).
+    assert center[6, 10] == 1.0 and center[24, 29] == 1.0
+    np.testing.assert_allclose(center[6, 12], np.exp(-4 / 8), rtol=1e-6)
+    np.testing.assert_allclose(center[8, 11], np.exp(-5 / 8), rtol=1e-6)
+    assert center[6, 10 + 8] == 0.0  # beyond 3 sigma + 1 = 7 px
     assert center.max() == 1.0
     np.testing.assert_allclose(t["offset"][4, 5], [6.5 - 4, 9.5 - 5])
     np.testing.assert_allclose(t["offset"][29, 24], [23.5 - 29, 29.0 - 24])
@@ -73,6 +74,68 @@ def test_instance_targets_heatmap_is_max_over_instances_and_ignores_stuff_ids():
     expected = np.maximum(gaussian(5, 5), gaussian(5, 9))
     np.testing.assert_allclose(t["center"][..., 0], expected, rtol=1e-6, atol=1e-7)
     assert t["offset_weights"][15, 15] == 0
+
+
+def _release_rule_targets(instance, sigma, things):
+    """The release's centre/offset rule, pixel by pixel: the peak at the mean pixel rounded half to
+    even, the Gaussian cut off at 3 sigma + 1 px per axis, the maximum over instances; offsets to
+    the unrounded mean."""
+    h, w = instance.shape
+    center = np.zeros((h, w))
+    offset = np.zeros((h, w, 2))
+    reach = 3 * sigma + 1
+    for inst_id in sorted(set(instance.ravel().tolist())):
+        if inst_id < 1000 or inst_id // 1000 not in things:
+            continue
+        pixels = [(y, x) for y in range(h) for x in range(w) if instance[y, x] == inst_id]
+        my = sum(y for y, _ in pixels) / len(pixels)
+        mx = sum(x for _, x in pixels) / len(pixels)
+        py, px = round(my), round(mx)  # Python's round: halves to even
+        for y in range(h):
+            for x in range(w):
+                if abs(y - py) <= reach and abs(x - px) <= reach:
+                    g = math.exp(-((y - py) ** 2 + (x - px) ** 2) / (2 * sigma**2))
+                    center[y, x] = max(center[y, x], g)
+        for y, x in pixels:
+            offset[y, x] = (my - y, mx - x)
+    return center, offset
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    boxes=st.lists(
+        st.tuples(st.integers(0, 13), st.integers(0, 17), st.integers(1, 6), st.integers(1, 6),
+                  st.sampled_from([1, 2, 3, 4])),
+        min_size=1, max_size=5,
+    ),
+)
+def test_instance_targets_match_the_release_rule(seed, boxes):
+    """Random rectangles (even sides give means ending in .5) and scattered instance pixels."""
+    rng = np.random.default_rng(seed)
+    instance = np.zeros((14, 18), np.int32)
+    for k, (y, x, bh, bw, cls) in enumerate(boxes, start=1):
+        instance[y : y + bh, x : x + bw] = cls * 1000 + k
+    scatter = rng.random(instance.shape) < 0.05
+    instance[scatter] = rng.choice([2001, 3001, 3999, 1005, 2, 3], scatter.sum())
+    semantic = np.where(instance >= 1000, instance // 1000, 0).astype(np.uint8)
+    sigma = 2.0
+    t = panoptic.instance_targets(semantic, instance, sigma=sigma, thing_ids=THINGS)
+    center, offset = _release_rule_targets(instance, sigma, THINGS)
+    np.testing.assert_allclose(t["center"][..., 0], center, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(t["offset"], offset, rtol=1e-6, atol=1e-5)
+
+
+def test_instance_centre_rounds_halves_to_even():
+    """Means 2.5 and 5.5 (x), 0.5 (y): peaks at x = 2 and 6, y = 0, where truncation gives 2, 5, 0."""
+    semantic = np.full((3, 12), 3, np.uint8)
+    instance = np.zeros((3, 12), np.int32)
+    instance[0:2, 2:4] = 3001  # mean (0.5, 2.5) -> (0, 2)
+    instance[0:2, 5:7] = 3002  # mean (0.5, 5.5) -> (0, 6)
+    t = panoptic.instance_targets(semantic, instance, sigma=1.0, thing_ids=THINGS)
+    c = t["center"][..., 0]
+    assert c[0, 2] == 1.0 and c[0, 6] == 1.0 and c[0, 5] < 1.0 and c[1, 2] < 1.0
+    np.testing.assert_allclose(t["offset"][1, 3], [0.5 - 1, 2.5 - 3])
 
 
 def test_instance_targets_rejects_bad_shapes():
