@@ -278,21 +278,26 @@ def panoptic_matching(
     gt: np.ndarray,
     num_classes: int,
     *,
+    thing_ids: Sequence[int] = THING_IDS,
     label_divisor: int = LABEL_DIVISOR,
     ignore_label: int = IGNORE_LABEL,
 ) -> dict[str, np.ndarray]:
-    """Per-class PQ statistics of one frame (panopticapi's ``pq_compute_single_core``, no crowd).
+    """Per-class PQ statistics of one frame (panopticapi's ``pq_compute_single_core``).
 
     Segments are the distinct values of a panoptic map (class = value // label_divisor); the value
-    ``ignore_label * label_divisor`` (any value of class ``ignore_label``) is void. A ground-truth
-    and a predicted segment of the same class match when IoU > 0.5, where the union leaves out the
-    predicted pixels on ground-truth void. Unmatched predicted segments lying more than half on
-    ground-truth void are not false positives.
+    ``ignore_label * label_divisor`` (any value of class ``ignore_label``) is void. In the ground
+    truth, the value ``c * label_divisor`` of a thing class ``c`` (thing pixels without an instance
+    id) is the crowd region of class ``c``: it is never matched and never a false negative. A
+    ground-truth and a predicted segment of the same class match when IoU > 0.5, where the union
+    leaves out the predicted pixels on ground-truth void (but not those on crowd). Unmatched
+    predicted segments of class ``c`` lying more than half on ground-truth void plus the crowd
+    region of class ``c`` are not false positives.
 
     Args:
       pred: [H, W] int predicted panoptic map.
       gt: [H, W] int ground-truth panoptic map.
       num_classes: C; classes other than void must lie in [0, C).
+      thing_ids: classes whose ground-truth value ``c * label_divisor`` is a crowd region.
 
     Returns:
       dict of [C] arrays: tp, fp, fn (int64) and iou (float64, sum of matched IoUs).
@@ -309,6 +314,9 @@ def panoptic_matching(
         bad = cls[~void & ((cls < 0) | (cls >= num_classes))]
         if bad.size:
             raise ValueError(f"{name} panoptic map has classes outside [0, {num_classes}): {bad}")
+    gt_crowd = ~gt_void & np.isin(gt_cls, np.asarray(thing_ids, np.int64)) & (
+        gt_ids % label_divisor == 0
+    )
 
     # Intersections [n_gt, n_pred] in one bincount.
     inter = np.bincount(
@@ -316,6 +324,8 @@ def panoptic_matching(
     ).reshape(len(gt_ids), len(pred_ids))
     gt_area, pred_area = inter.sum(1), inter.sum(0)
     pred_on_void = inter[gt_void].sum(0)
+    same_class = gt_cls[:, None] == pred_cls[None, :]
+    pred_on_crowd = np.sum(inter * (gt_crowd[:, None] & same_class), axis=0)
 
     tp = np.zeros(num_classes, np.int64)
     fp = np.zeros(num_classes, np.int64)
@@ -324,8 +334,8 @@ def panoptic_matching(
     union = gt_area[:, None] + pred_area[None, :] - inter - pred_on_void[None, :]
     with np.errstate(invalid="ignore", divide="ignore"):
         iou = np.where(inter > 0, inter / np.maximum(union, 1), 0.0)
-    same_class = gt_cls[:, None] == pred_cls[None, :]
-    candidate = (iou > 0.5) & same_class & ~gt_void[:, None] & ~pred_void[None, :]
+    segment = ~gt_void & ~gt_crowd
+    candidate = (iou > 0.5) & same_class & segment[:, None] & ~pred_void[None, :]
     # IoU > 0.5 makes matches unique: each segment has at most one partner.
     gi, pi = np.nonzero(candidate)
     np.add.at(tp, gt_cls[gi], 1)
@@ -334,9 +344,9 @@ def panoptic_matching(
     pred_matched = np.zeros(len(pred_ids), bool)
     gt_matched[gi] = True
     pred_matched[pi] = True
-    unmatched_gt = ~gt_matched & ~gt_void
-    np.add.at(fn, gt_cls[unmatched_gt], 1)
-    unmatched_pred = ~pred_matched & ~pred_void & (pred_on_void <= 0.5 * pred_area)
+    np.add.at(fn, gt_cls[~gt_matched & segment], 1)
+    ignored = pred_on_void + pred_on_crowd > 0.5 * pred_area
+    unmatched_pred = ~pred_matched & ~pred_void & ~ignored
     np.add.at(fp, pred_cls[unmatched_pred], 1)
     return {"tp": tp, "fp": fp, "fn": fn, "iou": iou_sum}
 
@@ -357,9 +367,13 @@ def _averages(tp, fp, fn, iou, classes) -> dict[str, float]:
 class PanopticAccumulator:
     """Panoptic quality over frames: per-class TP / FP / FN / IoU sums, class-averaged PQ, SQ, RQ.
 
+    Frames are matched by :func:`panoptic_matching` (panopticapi's rules, ground-truth crowd regions
+    ``c * label_divisor`` of the thing classes included).
+
     Attributes:
       num_classes: C, classes 0..C-1.
-      thing_ids: classes averaged into the ``_th`` numbers; the others into ``_st``.
+      thing_ids: classes averaged into the ``_th`` numbers, the others into ``_st``; their
+        ground-truth value ``c * label_divisor`` is a crowd region.
       exclude: classes left out of every average (e.g. sky on SemanticKITTI).
     """
 
@@ -397,7 +411,7 @@ class PanopticAccumulator:
             raise ValueError(f"expected matching [H, W] or [B, H, W], got {pred.shape}, {gt.shape}")
         for p, g in zip(pred.reshape(-1, *pred.shape[-2:]), gt.reshape(-1, *gt.shape[-2:])):
             stats = panoptic_matching(
-                p, g, self.num_classes,
+                p, g, self.num_classes, thing_ids=self.thing_ids,
                 label_divisor=self.label_divisor, ignore_label=self.ignore_label,
             )
             self.tp += stats["tp"]

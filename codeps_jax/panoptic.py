@@ -131,9 +131,13 @@ def panoptic_labels(
 ) -> np.ndarray:
     """Ground-truth panoptic map from semantic and instance labels (host side, numpy).
 
-    Thing pixels with an instance id become ``class * label_divisor + (id % label_divisor)``; stuff
-    pixels ``class * label_divisor``; void pixels, and thing pixels without an instance id (crowd
-    regions), become ``ignore_label * label_divisor`` so that PQ ignores them.
+    Thing pixels with an instance id become ``class * label_divisor + k`` (``k = id %
+    label_divisor``); stuff pixels ``class * label_divisor``; thing pixels without an instance id
+    (crowd regions) too, ``class * label_divisor``, which
+    :class:`codeps_jax.metrics.PanopticAccumulator` treats as the class's crowd region (as
+    panopticapi: neither matched nor missed); void pixels become ``ignore_label * label_divisor``.
+    So that crowd keeps ``k = 0`` to itself, an instance with ``k = 0`` (Cityscapes counts from 0)
+    takes the smallest ``k >= 1`` its class does not use.
 
     Args:
       semantic: [..., H, W] integer class map.
@@ -151,11 +155,17 @@ def panoptic_labels(
         )
     things = _check_thing_ids(thing_ids)
     is_thing = np.isin(semantic, things)
-    panoptic = semantic * label_divisor
-    has_id = instance >= label_divisor
-    panoptic = np.where(is_thing & has_id, panoptic + instance % label_divisor, panoptic)
-    void = (semantic == ignore_label) | (is_thing & ~has_id)
-    panoptic = np.where(void, ignore_label * label_divisor, panoptic)
+    has_id = is_thing & (instance >= label_divisor)
+    k = np.where(has_id, instance % label_divisor, 0)
+    first = has_id & (k == 0)
+    for cls in np.unique(semantic[first]):
+        of_class = semantic == cls
+        free = np.setdiff1d(np.arange(1, label_divisor), k[has_id & of_class])
+        if free.size == 0:
+            raise ValueError(f"class {cls} uses every instance id 1..{label_divisor - 1}")
+        k = np.where(first & of_class, free[0], k)
+    panoptic = semantic * label_divisor + k
+    panoptic = np.where(semantic == ignore_label, ignore_label * label_divisor, panoptic)
     return panoptic.astype(np.int32)
 
 

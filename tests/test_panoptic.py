@@ -148,9 +148,15 @@ def test_instance_targets_rejects_bad_shapes():
 def test_panoptic_labels():
     semantic = np.array([[0, 3, 3, 255], [1, 3, 2, 2]], np.uint8)
     instance = np.array([[0, 3001, 3001, 0], [0, 0, 2005, 2005]], np.int32)
-    expected = [[0, 3001, 3001, 255000], [1000, 255000, 2005, 2005]]
+    # The car pixel without an instance id is the car's crowd region, 3000.
+    expected = [[0, 3001, 3001, 255000], [1000, 3000, 2005, 2005]]
     got = panoptic.panoptic_labels(semantic, instance, thing_ids=THINGS)
     np.testing.assert_array_equal(got, expected)
+    # Instance k = 0 (Cityscapes counts from 0) moves to the smallest free k of its class.
+    semantic = np.array([[3, 3, 3, 3, 2]], np.uint8)
+    instance = np.array([[3000, 3001, 3003, 0, 2000]], np.int32)
+    got = panoptic.panoptic_labels(semantic, instance, thing_ids=THINGS)
+    np.testing.assert_array_equal(got, [[3002, 3001, 3003, 3000, 2001]])
 
 
 # --------------------------------------------------------------------------------------------------
