@@ -8,6 +8,7 @@ and nowhere in the jitted core.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import math
@@ -24,14 +25,14 @@ from tqdm import tqdm
 from codeps_jax import report, steps
 from codeps_jax.checkpoint import architecture_of, save_model
 from codeps_jax.buffers import SourceBuffer, TargetBuffer, effective_capacity, rare_class_sample, random_sample
-from codeps_jax.classes import CLASS_NAMES, IGNORE_LABEL, LABEL_DIVISOR, NUM_CLASSES, THING_IDS
+from codeps_jax.classes import CLASS_NAMES, IGNORE_LABEL, NUM_CLASSES, THING_IDS
 from codeps_jax.config import Config, DataConfig, StageConfig
 from codeps_jax.data.datasets import open_dataset
 from codeps_jax.data.sample import Sample, resize_sample
 from codeps_jax.errors import BadFrameError, CheckpointError, UserError
 from codeps_jax.metrics import DepthAccumulator, PanopticAccumulator, SemanticAccumulator, depth_errors
 from codeps_jax.models.codeps import CoDEPSNet
-from codeps_jax.panoptic import instance_targets
+from codeps_jax.panoptic import instance_targets, panoptic_fusion, panoptic_labels
 from codeps_jax.run_state import latest_run, load_run, save_run
 from codeps_jax.state import TrainState, create_train_state, make_optimizer
 
@@ -112,13 +113,33 @@ def panoptic_targets(sample: Sample, config: Config) -> dict[str, np.ndarray]:
                             small_instance_weight=il.small_instance_weight)
 
 
-def gt_panoptic(semantic: np.ndarray, instance: np.ndarray | None) -> np.ndarray:
-    """Ground-truth panoptic map: class*1000 (+ k for thing instances), void as 255*1000."""
-    pan = semantic.astype(np.int64) * LABEL_DIVISOR
-    if instance is not None:
-        has = instance >= LABEL_DIVISOR
-        pan = np.where(has, instance.astype(np.int64), pan)
-    return pan
+def gt_panoptic(semantic: np.ndarray, instance: np.ndarray | None, *,
+                ground_truth: str = "panopticapi", sigma: float = 8.0,
+                post: steps.PostProcessSettings = steps.PostProcessSettings()) -> np.ndarray:
+    """Ground-truth panoptic map [H, W] for PQ (class*1000 + k, void 255*1000).
+
+    "panopticapi": :func:`panoptic_labels`; thing pixels without an instance id are crowd
+    regions, which PQ ignores as panopticapi does (no instance map: all thing pixels are crowd).
+    "release": as the CoDEPS release, the panoptic fusion (`post`) of the ground-truth semantics
+    with the centre heatmap and offsets of :func:`instance_targets` (`sigma`), so crowd pixels join
+    the nearest instance, and thing pixels become void when the frame has no instance.
+    """
+    inst = np.zeros(semantic.shape, np.int32) if instance is None else instance
+    if ground_truth == "panopticapi":
+        return panoptic_labels(semantic, inst)
+    if ground_truth != "release":
+        raise ValueError(f"unknown panoptic ground truth {ground_truth!r}")
+    t = instance_targets(semantic, inst, sigma=sigma)
+    pan = panoptic_fusion(jnp.asarray(semantic, jnp.int32), jnp.asarray(t["center"]),
+                          jnp.asarray(t["offset"]), threshold=post.center_threshold,
+                          nms_kernel=post.nms_kernel, top_k=post.top_k)
+    return np.asarray(pan)
+
+
+def panoptic_ground_truth(config: Config) -> Callable[[np.ndarray, np.ndarray | None], np.ndarray]:
+    """:func:`gt_panoptic` with the config's `eval.panoptic_ground_truth` and its settings."""
+    return functools.partial(gt_panoptic, ground_truth=config.eval.panoptic_ground_truth,
+                             sigma=config.losses.instance_loss.sigma, post=post_settings(config))
 
 
 def _k_array(sample: Sample) -> np.ndarray:
@@ -137,8 +158,10 @@ def check_size(hw: tuple[int, int], what: str) -> None:
 class ProtocolMetrics:
     """Accumulates semantic IoU, PQ and depth errors of one protocol, checkpointable."""
 
-    def __init__(self, exclude: tuple[int, ...] = (), min_depth=0.1, max_depth=80.0):
+    def __init__(self, exclude: tuple[int, ...] = (), min_depth=0.1, max_depth=80.0,
+                 panoptic_gt: Callable[[np.ndarray, np.ndarray | None], np.ndarray] = gt_panoptic):
         self.exclude = exclude
+        self.panoptic_gt = panoptic_gt
         self.min_depth, self.max_depth = min_depth, max_depth
         self.semantic = SemanticAccumulator(NUM_CLASSES, exclude=exclude)
         self.panoptic = PanopticAccumulator(NUM_CLASSES, THING_IDS, exclude=exclude)
@@ -151,7 +174,7 @@ class ProtocolMetrics:
         if sample.semantic is not None:
             self.labelled += 1
             self.semantic.update(pred["semantic"], sample.semantic)
-            self.panoptic.update(pred["panoptic"], gt_panoptic(sample.semantic, sample.instance))
+            self.panoptic.update(pred["panoptic"], self.panoptic_gt(sample.semantic, sample.instance))
         if sample.depth is not None and np.any(sample.depth > 0):
             errs = _depth_errors(pred["depth"], sample.depth, self.min_depth, self.max_depth)
             self.depth.update(jax.device_get(errs))
@@ -216,7 +239,8 @@ def evaluate(net: CoDEPSNet, params: dict, batch_stats: dict, dataset: Any, conf
              desc: str = "evaluate", skipped: list | None = None) -> dict:
     """Metrics of a frozen model (EMA params) over `dataset[indices]`; bad frames are skipped."""
     predict_fn = predict_fn or make_predict(net, config)
-    acc = ProtocolMetrics(exclude_ids(config), config.eval.min_depth, config.eval.max_depth)
+    acc = ProtocolMetrics(exclude_ids(config), config.eval.min_depth, config.eval.max_depth,
+                          panoptic_gt=panoptic_ground_truth(config))
     indices = list(range(len(dataset))) if indices is None else list(indices)
     for i in tqdm(indices, desc=desc, leave=False, dynamic_ncols=True):
         try:
@@ -403,7 +427,8 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
                                            int(_feature_dim(net, variables, hw_buffer)))
 
     exclude = exclude_ids(config)
-    new_metrics = lambda: ProtocolMetrics(exclude, config.eval.min_depth, config.eval.max_depth)
+    new_metrics = lambda: ProtocolMetrics(exclude, config.eval.min_depth, config.eval.max_depth,
+                                          panoptic_gt=panoptic_ground_truth(config))
     p1 = new_metrics()
     curve: list[dict] = []
     skipped: list[str] = []
