@@ -224,7 +224,7 @@ class EvalConfig:
     top_k: int = 200
     exclude_classes: tuple[str, ...] = ()
     max_frames: int | None = None  # protocol 3: evaluate at most this many source-val frames
-    # PQ ground truth: "panopticapi" (crowd regions void) or "release" (the release's panoptic
+    # PQ ground truth: "panopticapi" (crowd regions ignored) or "release" (the release's panoptic
     # fusion of the ground-truth centre/offset maps).
     panoptic_ground_truth: str = "panopticapi"
 

@@ -48,9 +48,11 @@ def instance_targets(
     """Panoptic-DeepLab training targets for the centre, offset and semantic losses.
 
     An instance is a value ``v >= label_divisor`` of ``instance`` whose class ``v // label_divisor``
-    is in ``thing_ids``; values below ``label_divisor`` mean "no instance". As in Panoptic-DeepLab's
-    ``PanopticTargetGenerator``, each instance contributes a Gaussian (peak 1 at its mean pixel
-    truncated to integers, cut off at ±(3σ+1) px) and the heatmap is the maximum over instances.
+    is in ``thing_ids``; values below ``label_divisor`` mean "no instance" (crowd regions). Each
+    instance contributes a Gaussian, cut off at ±(3σ+1) px, whose peak 1 sits at its mean pixel
+    rounded to the nearest integer, halves to even (``np.round``), as in the CoDEPS release
+    (Panoptic-DeepLab's ``PanopticTargetGenerator`` truncates instead); the heatmap is the maximum
+    over instances. The offsets point to the unrounded mean pixel.
 
     Args:
       semantic: [H, W] integer class map (``ignore_label`` = void).
@@ -99,7 +101,7 @@ def instance_targets(
         offset[ys, xs, 0] = cy - ys
         offset[ys, xs, 1] = cx - xs
         offset_weights[ys, xs] = 1.0
-        py, px = int(cy), int(cx)
+        py, px = int(np.round(cy)), int(np.round(cx))
         y0, y1 = max(0, py - radius), min(height, py + radius + 1)
         x0, x1 = max(0, px - radius), min(width, px + radius + 1)
         gy = np.arange(y0, y1, dtype=np.float64)[:, None] - py
@@ -129,9 +131,13 @@ def panoptic_labels(
 ) -> np.ndarray:
     """Ground-truth panoptic map from semantic and instance labels (host side, numpy).
 
-    Thing pixels with an instance id become ``class * label_divisor + (id % label_divisor)``; stuff
-    pixels ``class * label_divisor``; void pixels, and thing pixels without an instance id (crowd
-    regions), become ``ignore_label * label_divisor`` so that PQ ignores them.
+    Thing pixels with an instance id become ``class * label_divisor + k`` (``k = id %
+    label_divisor``); stuff pixels ``class * label_divisor``; thing pixels without an instance id
+    (crowd regions) too, ``class * label_divisor``, which
+    :class:`codeps_jax.metrics.PanopticAccumulator` treats as the class's crowd region (as
+    panopticapi: neither matched nor missed); void pixels become ``ignore_label * label_divisor``.
+    So that crowd keeps ``k = 0`` to itself, an instance with ``k = 0`` (Cityscapes counts from 0)
+    takes the smallest ``k >= 1`` its class does not use.
 
     Args:
       semantic: [..., H, W] integer class map.
@@ -149,11 +155,17 @@ def panoptic_labels(
         )
     things = _check_thing_ids(thing_ids)
     is_thing = np.isin(semantic, things)
-    panoptic = semantic * label_divisor
-    has_id = instance >= label_divisor
-    panoptic = np.where(is_thing & has_id, panoptic + instance % label_divisor, panoptic)
-    void = (semantic == ignore_label) | (is_thing & ~has_id)
-    panoptic = np.where(void, ignore_label * label_divisor, panoptic)
+    has_id = is_thing & (instance >= label_divisor)
+    k = np.where(has_id, instance % label_divisor, 0)
+    first = has_id & (k == 0)
+    for cls in np.unique(semantic[first]):
+        of_class = semantic == cls
+        free = np.setdiff1d(np.arange(1, label_divisor), k[has_id & of_class])
+        if free.size == 0:
+            raise ValueError(f"class {cls} uses every instance id 1..{label_divisor - 1}")
+        k = np.where(first & of_class, free[0], k)
+    panoptic = semantic * label_divisor + k
+    panoptic = np.where(semantic == ignore_label, ignore_label * label_divisor, panoptic)
     return panoptic.astype(np.int32)
 
 

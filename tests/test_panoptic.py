@@ -1,6 +1,7 @@
 """Tests for codeps_jax.panoptic: instance targets and the jitted panoptic post-processing."""
 
 import itertools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -9,7 +10,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from codeps_jax import panoptic
+from codeps_jax import classes, online, panoptic
+from codeps_jax.config import from_dict
+from codeps_jax.data.sample import Sample
 from codeps_jax.metrics import PanopticAccumulator
 
 THINGS = (2, 3)
@@ -41,11 +44,11 @@ def test_instance_targets_known_answers():
     assert t["center"].shape == (32, 40, 1) and t["center"].dtype == np.float32
     assert t["offset"].shape == (32, 40, 2) and t["offset"].dtype == np.float32
     center = t["center"][..., 0]
-    # Car: mean pixel (6.5, 9.5) -> peak at (6, 9); person: (23.5, 29) -> (23, 29).
-    assert center[6, 9] == 1.0 and center[23, 29] == 1.0
-    np.testing.assert_allclose(center[6, 11], np.exp(-4 / 8), rtol=1e-6)
-    np.testing.assert_allclose(center[8, 10], np.exp(-5 / 8), rtol=1e-6)
-    assert center[6, 9 + 8] == 0.0  # beyond 3 sigma + 1 = 7 px
+    # Car: mean pixel (6.5, 9.5) -> peak at (6, 10); person: (23.5, 29) -> (24, 29) (halves to even).
+    assert center[6, 10] == 1.0 and center[24, 29] == 1.0
+    np.testing.assert_allclose(center[6, 12], np.exp(-4 / 8), rtol=1e-6)
+    np.testing.assert_allclose(center[8, 11], np.exp(-5 / 8), rtol=1e-6)
+    assert center[6, 10 + 8] == 0.0  # beyond 3 sigma + 1 = 7 px
     assert center.max() == 1.0
     np.testing.assert_allclose(t["offset"][4, 5], [6.5 - 4, 9.5 - 5])
     np.testing.assert_allclose(t["offset"][29, 24], [23.5 - 29, 29.0 - 24])
@@ -75,6 +78,68 @@ def test_instance_targets_heatmap_is_max_over_instances_and_ignores_stuff_ids():
     assert t["offset_weights"][15, 15] == 0
 
 
+def _release_rule_targets(instance, sigma, things):
+    """The release's centre/offset rule, pixel by pixel: the peak at the mean pixel rounded half to
+    even, the Gaussian cut off at 3 sigma + 1 px per axis, the maximum over instances; offsets to
+    the unrounded mean."""
+    h, w = instance.shape
+    center = np.zeros((h, w))
+    offset = np.zeros((h, w, 2))
+    reach = 3 * sigma + 1
+    for inst_id in sorted(set(instance.ravel().tolist())):
+        if inst_id < 1000 or inst_id // 1000 not in things:
+            continue
+        pixels = [(y, x) for y in range(h) for x in range(w) if instance[y, x] == inst_id]
+        my = sum(y for y, _ in pixels) / len(pixels)
+        mx = sum(x for _, x in pixels) / len(pixels)
+        py, px = round(my), round(mx)  # Python's round: halves to even
+        for y in range(h):
+            for x in range(w):
+                if abs(y - py) <= reach and abs(x - px) <= reach:
+                    g = math.exp(-((y - py) ** 2 + (x - px) ** 2) / (2 * sigma**2))
+                    center[y, x] = max(center[y, x], g)
+        for y, x in pixels:
+            offset[y, x] = (my - y, mx - x)
+    return center, offset
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    boxes=st.lists(
+        st.tuples(st.integers(0, 13), st.integers(0, 17), st.integers(1, 6), st.integers(1, 6),
+                  st.sampled_from([1, 2, 3, 4])),
+        min_size=1, max_size=5,
+    ),
+)
+def test_instance_targets_match_the_release_rule(seed, boxes):
+    """Random rectangles (even sides give means ending in .5) and scattered instance pixels."""
+    rng = np.random.default_rng(seed)
+    instance = np.zeros((14, 18), np.int32)
+    for k, (y, x, bh, bw, cls) in enumerate(boxes, start=1):
+        instance[y : y + bh, x : x + bw] = cls * 1000 + k
+    scatter = rng.random(instance.shape) < 0.05
+    instance[scatter] = rng.choice([2001, 3001, 3999, 1005, 2, 3], scatter.sum())
+    semantic = np.where(instance >= 1000, instance // 1000, 0).astype(np.uint8)
+    sigma = 2.0
+    t = panoptic.instance_targets(semantic, instance, sigma=sigma, thing_ids=THINGS)
+    center, offset = _release_rule_targets(instance, sigma, THINGS)
+    np.testing.assert_allclose(t["center"][..., 0], center, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(t["offset"], offset, rtol=1e-6, atol=1e-5)
+
+
+def test_instance_centre_rounds_halves_to_even():
+    """Means 2.5 and 5.5 (x), 0.5 (y): peaks at x = 2 and 6, y = 0, where truncation gives 2, 5, 0."""
+    semantic = np.full((3, 12), 3, np.uint8)
+    instance = np.zeros((3, 12), np.int32)
+    instance[0:2, 2:4] = 3001  # mean (0.5, 2.5) -> (0, 2)
+    instance[0:2, 5:7] = 3002  # mean (0.5, 5.5) -> (0, 6)
+    t = panoptic.instance_targets(semantic, instance, sigma=1.0, thing_ids=THINGS)
+    c = t["center"][..., 0]
+    assert c[0, 2] == 1.0 and c[0, 6] == 1.0 and c[0, 5] < 1.0 and c[1, 2] < 1.0
+    np.testing.assert_allclose(t["offset"][1, 3], [0.5 - 1, 2.5 - 3])
+
+
 def test_instance_targets_rejects_bad_shapes():
     with pytest.raises(ValueError, match="semantic"):
         panoptic.instance_targets(np.zeros((2, 3, 1)), np.zeros((2, 3, 1)))
@@ -85,9 +150,15 @@ def test_instance_targets_rejects_bad_shapes():
 def test_panoptic_labels():
     semantic = np.array([[0, 3, 3, 255], [1, 3, 2, 2]], np.uint8)
     instance = np.array([[0, 3001, 3001, 0], [0, 0, 2005, 2005]], np.int32)
-    expected = [[0, 3001, 3001, 255000], [1000, 255000, 2005, 2005]]
+    # The car pixel without an instance id is the car's crowd region, 3000.
+    expected = [[0, 3001, 3001, 255000], [1000, 3000, 2005, 2005]]
     got = panoptic.panoptic_labels(semantic, instance, thing_ids=THINGS)
     np.testing.assert_array_equal(got, expected)
+    # Instance k = 0 (Cityscapes counts from 0) moves to the smallest free k of its class.
+    semantic = np.array([[3, 3, 3, 3, 2]], np.uint8)
+    instance = np.array([[3000, 3001, 3003, 0, 2000]], np.int32)
+    got = panoptic.panoptic_labels(semantic, instance, thing_ids=THINGS)
+    np.testing.assert_array_equal(got, [[3002, 3001, 3003, 3000, 2001]])
 
 
 # --------------------------------------------------------------------------------------------------
@@ -282,3 +353,91 @@ def test_fusion_invariants(seed, num_peaks):
         assert len(pairs) == len({g for g, _ in pairs}) == len({p for _, p in pairs})
     else:
         assert np.all(pan[thing] == 255000)
+
+
+# --------------------------------------------------------------------------------------------------
+# Ground truth for PQ (codeps_jax.online.gt_panoptic)
+# --------------------------------------------------------------------------------------------------
+
+
+def _release_rule_ground_truth(semantic, instance, things):
+    """The release's PQ ground truth, pixel by pixel: every thing pixel goes to the nearest
+    instance centre (its rounded mean pixel) from where its offset points (the instance's mean;
+    itself on crowd), centres in raster order break ties; a group takes the majority class of its
+    thing pixels (ties: the smaller class); no centre: thing pixels are void."""
+    h, w = semantic.shape
+    means = {}
+    for inst_id in sorted(set(instance.ravel().tolist())):
+        if inst_id >= 1000 and inst_id // 1000 in things:
+            ys, xs = zip(*[(y, x) for y in range(h) for x in range(w) if instance[y, x] == inst_id])
+            means[inst_id] = (sum(ys) / len(ys), sum(xs) / len(xs))
+    centres = sorted({(round(my), round(mx)) for my, mx in means.values()})
+    group = np.zeros((h, w), np.int64)
+    for y in range(h):
+        for x in range(w):
+            if semantic[y, x] in things and centres:
+                ty, tx = means.get(int(instance[y, x]), (y, x))
+                d = [(ty - cy) ** 2 + (tx - cx) ** 2 for cy, cx in centres]
+                group[y, x] = d.index(min(d)) + 1
+    out = np.where(semantic == 255, 255000, semantic.astype(np.int64) * 1000)
+    out[np.isin(semantic, things)] = 255000
+    for g in range(1, len(centres) + 1):
+        classes = semantic[group == g].tolist()
+        if classes:
+            cls = min(set(classes), key=lambda c: (-classes.count(c), c))
+            out[group == g] = cls * 1000 + g
+    return out
+
+
+def _same_segments(a, b):
+    """Equal up to the instance numbering: same classes, and a bijection between the ids."""
+    assert np.array_equal(a // 1000, b // 1000)
+    pairs = set(zip(a.ravel().tolist(), b.ravel().tolist()))
+    return len(pairs) == len({p for p, _ in pairs}) == len({q for _, q in pairs})
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_release_ground_truth_matches_the_release_rule(seed):
+    things = classes.THING_IDS
+    rng = np.random.default_rng(seed)
+    cells = (4, 5)
+    semantic = rng.choice([0, 3, 255, *things], cells)
+    k = rng.integers(0, 3, cells)  # 0 on a thing class: crowd
+    instance = np.where(np.isin(semantic, things) & (k > 0), semantic * 1000 + k, 0)
+    ones = np.ones((3, 3), np.int64)
+    semantic = np.kron(semantic, ones).astype(np.uint8)
+    instance = np.kron(instance, ones).astype(np.int32)
+    got = online.gt_panoptic(semantic, instance, ground_truth="release")
+    expected = _release_rule_ground_truth(semantic, instance, things)
+    assert _same_segments(got, expected)
+
+
+def test_ground_truth_options_treat_crowd_as_the_release_and_panopticapi_do():
+    """A car, a crowd of cars beside it, a person: the prediction is the release's ground truth."""
+    car, person = classes.THING_IDS[2], classes.THING_IDS[0]
+    semantic = np.zeros((8, 16), np.uint8)
+    instance = np.zeros((8, 16), np.int32)
+    semantic[2:6, 1:5], instance[2:6, 1:5] = car, car * 1000 + 1
+    semantic[2:6, 5:7] = car  # crowd, nearest to the car's centre
+    semantic[1:7, 10:14], instance[1:7, 10:14] = person, person * 1000 + 1
+    release = online.gt_panoptic(semantic, instance, ground_truth="release")
+    assert len(np.unique(release[semantic == car])) == 1  # the crowd joined the car
+    api = online.gt_panoptic(semantic, instance)
+    np.testing.assert_array_equal(api[2:6, 5:7], car * 1000)  # the car's crowd region
+    np.testing.assert_array_equal(api, panoptic.panoptic_labels(semantic, instance))
+    with pytest.raises(ValueError, match="ground truth"):
+        online.gt_panoptic(semantic, instance, ground_truth="coco")
+
+    sample = Sample(frames=np.zeros((3, 8, 16, 3), np.uint8), intrinsics=(8.0, 8.0, 8.0, 4.0),
+                    semantic=semantic, instance=instance)
+    pred = {"semantic": semantic, "panoptic": release, "depth": np.ones((8, 16), np.float32)}
+    pq = {}
+    for option in ("panopticapi", "release"):
+        config = from_dict({"eval": {"panoptic_ground_truth": option}})
+        metrics = online.ProtocolMetrics(panoptic_gt=online.panoptic_ground_truth(config))
+        metrics.update(pred, sample)
+        pq[option] = metrics.panoptic.result()["pq_per_class"][car]
+    # Release: a perfect match. panopticapi: the crowd pixels stay in the union, IoU 16/24.
+    assert pq["release"] == pytest.approx(100.0)
+    assert pq["panopticapi"] == pytest.approx(100 * 16 / 24)
