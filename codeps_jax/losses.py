@@ -107,6 +107,30 @@ def resize_area(x: jax.Array, hw: tuple[int, int]) -> jax.Array:
     return jnp.einsum("ih,bhwc,jw->bijc", _area_matrix(h, nh), x, _area_matrix(w, nw))
 
 
+def resize_bilinear(x: jax.Array, hw: tuple[int, int]) -> jax.Array:
+    """Downsizes [B, H, W, C] to [B, h, w, C] like torch `F.interpolate(mode="bilinear",
+    align_corners=False)` without antialiasing.
+
+    Output pixel i samples the input at the half-pixel position (i + 0.5) H/h - 0.5 (same for x)
+    with linear interpolation between its two nearest input pixels; for h <= H those positions
+    lie inside the image, so no edge clamping is involved. For an exact factor 2 this is 2x2 block
+    averaging (`resize_area`); for factor 2^s, s >= 2, it averages only the middle 2x2 pixels of
+    each 2^s x 2^s block. `jax.image.resize(method="linear", antialias=False)` implements exactly
+    this rule.
+    """
+    _check(x, 4, None, "resize_bilinear x")
+    b, h, w, c = x.shape
+    x = x.astype(jnp.float32)
+    if tuple(hw) == (h, w):
+        return x
+    if hw[0] > h or hw[1] > w:
+        raise ValueError(f"resize_bilinear: only downsizes, got {(h, w)} -> {tuple(hw)}")
+    return jax.image.resize(x, (b, *hw, c), method="linear", antialias=False)
+
+
+_DOWNSCALERS = {"bilinear": resize_bilinear, "area": resize_area}
+
+
 def photometric_loss(
     target: jax.Array,
     neighbours: jax.Array,
@@ -116,11 +140,13 @@ def photometric_loss(
     key: jax.Array,
     *,
     num_scales: int = 5,
+    downscale: str = "bilinear",
 ) -> jax.Array:
     """Multi-scale auto-masked minimum reprojection loss (Monodepth2), per sample.
 
     For each scale s = 0 .. num_scales-1, at size (H_s, W_s) = (H // 2^s, W // 2^s):
-      depth_s, target_s, neighbours_s = area-downsampled (`resize_area`) full-resolution inputs;
+      depth_s, target_s, neighbours_s = the full-resolution inputs downsized to (H_s, W_s) by
+        `resize_bilinear` (downscale="bilinear", the release) or `resize_area` ("area");
       K_s = K.rescale((H, W), (H_s, W_s));
       e_j = reconstruction_error(warp_frame(neighbour_j, depth_s, K_s, T_j), target_s), j = 0, 1;
       i_j = reconstruction_error(neighbour_j, target_s) + 1e-5 * N(0, 1) (noise from `key`);
@@ -135,6 +161,8 @@ def photometric_loss(
       T: [B, 2, 4, 4], transforms from frame t to each neighbour (same order as `neighbours`).
       key: PRNG key for the tie-break noise.
       num_scales: number of scales; H // 2^(num_scales-1) and W // ... must be >= 2.
+      downscale: "bilinear" (torch bilinear, align_corners=False, no antialiasing, as the release)
+        or "area" (block averaging); static.
 
     Returns:
       [B] float32 >= 0 (up to the 1e-5 noise), differentiable in depth and T.
@@ -154,6 +182,9 @@ def photometric_loss(
         raise ValueError(f"photometric_loss: num_scales must be >= 1, got {num_scales}")
     if min(h, w) >> (num_scales - 1) < 2:
         raise ValueError(f"photometric_loss: image {h}x{w} too small for {num_scales} scales (coarsest side < 2)")
+    if downscale not in _DOWNSCALERS:
+        raise ValueError(f"photometric_loss: downscale must be one of {sorted(_DOWNSCALERS)}, got {downscale!r}")
+    resize = _DOWNSCALERS[downscale]
 
     def repeat_per_neighbour(field):  # [] or [B] -> [] or [B*2], sample-major like the reshape below
         field = jnp.asarray(field)
@@ -169,9 +200,9 @@ def photometric_loss(
     offset = 0
     total = jnp.zeros((b,), jnp.float32)
     for s, hw in enumerate(sizes):
-        tgt = resize_area(target, hw)
-        dep = resize_area(depth, hw)
-        nbs = resize_area(neighbours.reshape((b * 2, h, w, 3)), hw)
+        tgt = resize(target, hw)
+        dep = resize(depth, hw)
+        nbs = resize(neighbours.reshape((b * 2, h, w, 3)), hw)
         warped, _ = warp_frame(nbs, jnp.repeat(dep, 2, axis=0), K2.rescale((h, w), hw), T2)
         preds = jnp.concatenate([warped, nbs], axis=0)  # [2 (warped, identity) * B * 2, h, w, 3]
         errors = reconstruction_error(preds, jnp.tile(jnp.repeat(tgt, 2, axis=0), (2, 1, 1, 1)))

@@ -42,7 +42,7 @@ def _smooth_images(rng, shape):
     return out + rng.uniform(0, 0.05, size=shape).astype(np.float32)
 
 
-_photometric = jax.jit(losses.photometric_loss, static_argnames="num_scales")
+_photometric = jax.jit(losses.photometric_loss, static_argnames=("num_scales", "downscale"))
 
 
 # --------------------------------------------------------------------------- torch references
@@ -75,8 +75,17 @@ def _torch_reprojection(pred, target):
     return 0.85 * _torch_ssim(pred, target).mean(1, True) + 0.15 * l1
 
 
-def _torch_photometric(target, neighbours, depth, K, T, num_scales):
-    """Monodepth2's BackprojectDepth / Project3D / grid_sample(border) loss with downscaled depth."""
+def _torch_downscale(x, hw, mode):
+    """The release's pyramid level: F.interpolate straight from full resolution (NCHW)."""
+    f = _torch().nn.functional
+    if mode == "bilinear":
+        return f.interpolate(x, size=hw, mode="bilinear", align_corners=False, antialias=False)
+    return f.interpolate(x, size=hw, mode="area")
+
+
+def _torch_photometric(target, neighbours, depth, K, T, num_scales, mode):
+    """Monodepth2's BackprojectDepth / Project3D / grid_sample(border) loss with downscaled depth,
+    the pyramid made by `_torch_downscale(..., mode)`."""
     torch = _torch()
     f = torch.nn.functional
     nchw = lambda a: torch.from_numpy(np.ascontiguousarray(a)).permute(0, 3, 1, 2).double()  # noqa: E731
@@ -86,8 +95,8 @@ def _torch_photometric(target, neighbours, depth, K, T, num_scales):
     total = torch.zeros(B, dtype=torch.float64)
     for s in range(num_scales):
         h, w = H >> s, W >> s
-        tgt = f.interpolate(tgt_full, size=(h, w), mode="area")
-        dep = f.interpolate(dep_full, size=(h, w), mode="area")
+        tgt = _torch_downscale(tgt_full, (h, w), mode)
+        dep = _torch_downscale(dep_full, (h, w), mode)
         Ks = Kfull.clone()
         Ks[:, 0, :] *= w / W
         Ks[:, 1, :] *= h / H
@@ -97,7 +106,7 @@ def _torch_photometric(target, neighbours, depth, K, T, num_scales):
         cam = torch.linalg.inv(Ks) @ pix * dep.view(B, 1, -1)
         errors = []
         for j in range(2):
-            nb = f.interpolate(nbs_full[j], size=(h, w), mode="area")
+            nb = _torch_downscale(nbs_full[j], (h, w), mode)
             Tj = torch.from_numpy(T[:, j].astype(np.float64))
             p = Ks @ (Tj[:, :3, :3] @ cam + Tj[:, :3, 3:])
             uv = p[:, :2] / (p[:, 2:3] + 1e-7)
@@ -138,34 +147,84 @@ def test_resize_area_matches_torch_area_interpolation(hw):
     np.testing.assert_allclose(losses.resize_area(x, hw), expected.permute(0, 2, 3, 1).numpy(), atol=1e-6)
 
 
+@pytest.mark.parametrize("full", [(16, 32), (24, 40), (17, 33), (100, 70)])
+@pytest.mark.parametrize("scale", [1, 2, 3, 4])
+def test_resize_bilinear_matches_torch_bilinear_interpolation(full, scale):
+    torch = _torch()
+    hw = (full[0] >> scale, full[1] >> scale)
+    x = np.random.default_rng(scale).uniform(size=(2, *full, 3)).astype(np.float32)
+    expected = _torch_downscale(torch.from_numpy(x).permute(0, 3, 1, 2), hw, "bilinear").permute(0, 2, 3, 1).numpy()
+    got = losses.resize_bilinear(x, hw)
+    assert got.shape == (2, *hw, 3)
+    np.testing.assert_allclose(got, expected, atol=1e-6)
+    np.testing.assert_allclose(jax.jit(losses.resize_bilinear, static_argnums=1)(x, hw), expected, atol=1e-6)
+    # For an exact factor 2 the half-pixel sample is the mean of a 2x2 block, i.e. area averaging;
+    # from factor 4 on it averages only the middle 2x2 of each block, and the rules disagree.
+    gap = float(jnp.max(jnp.abs(got - losses.resize_area(x, hw))))
+    if scale == 1 and full[0] % 2 == 0 and full[1] % 2 == 0:
+        assert gap < 1e-6
+    else:
+        assert gap > 1e-2
+
+
+def test_resize_bilinear_keeps_the_size_and_only_downsizes():
+    x = np.random.default_rng(0).uniform(size=(1, 4, 6, 2)).astype(np.float32)
+    np.testing.assert_array_equal(losses.resize_bilinear(x, (4, 6)), x)
+    with pytest.raises(ValueError, match="only downsizes"):
+        losses.resize_bilinear(x, (8, 6))
+
+
 # --------------------------------------------------------------------------- photometric
 
 
-def test_photometric_loss_is_zero_for_identical_frames_and_identity_pose():
+@pytest.mark.parametrize("downscale", ["bilinear", "area"])
+def test_photometric_loss_is_zero_for_identical_frames_and_identity_pose(downscale):
     rng = np.random.default_rng(3)
     target = rng.uniform(size=(B, H, W, 3)).astype(np.float32)
     neighbours = np.stack([target, target], axis=1)
     depth = np.full((B, H, W, 1), 7.0, np.float32)
     T = np.tile(np.eye(4, dtype=np.float32), (B, 2, 1, 1))
-    loss = _photometric(target, neighbours, depth, _camera(), T, jax.random.PRNGKey(0), num_scales=3)
+    loss = _photometric(target, neighbours, depth, _camera(), T, jax.random.PRNGKey(0), num_scales=3,
+                        downscale=downscale)
     assert loss.shape == (B,)
     np.testing.assert_allclose(loss, 0.0, atol=1e-4)
     # ... and clearly positive for unrelated neighbours.
     other = rng.uniform(size=(B, 2, H, W, 3)).astype(np.float32)
-    assert float(jnp.min(_photometric(target, other, depth, _camera(), T, jax.random.PRNGKey(0), num_scales=3))) > 0.1
+    loss = _photometric(target, other, depth, _camera(), T, jax.random.PRNGKey(0), num_scales=3, downscale=downscale)
+    assert float(jnp.min(loss)) > 0.1
 
 
-@pytest.mark.parametrize("num_scales", [1, 3])
-def test_photometric_loss_matches_a_monodepth2_reference(num_scales):
+@pytest.mark.parametrize("downscale", ["bilinear", "area"])
+@pytest.mark.parametrize("num_scales", [1, 3, 4])
+def test_photometric_loss_matches_a_monodepth2_reference(num_scales, downscale):
     rng = np.random.default_rng(4)
     target = _smooth_images(rng, (B, H, W, 3))
     neighbours = _smooth_images(rng, (B, 2, H, W, 3))
     depth = rng.uniform(2.0, 20.0, size=(B, H, W, 1)).astype(np.float32)
     T = _poses(rng)
-    expected = _torch_photometric(target, neighbours, depth, _camera(), T, num_scales)
-    got = _photometric(target, neighbours, depth, _camera(), T, jax.random.PRNGKey(1), num_scales=num_scales)
+    expected = _torch_photometric(target, neighbours, depth, _camera(), T, num_scales, downscale)
+    got = _photometric(target, neighbours, depth, _camera(), T, jax.random.PRNGKey(1), num_scales=num_scales,
+                       downscale=downscale)
     # The reference has no tie-break noise; ours adds 1e-5 * N(0, 1) to the identity errors.
     np.testing.assert_allclose(got, expected, atol=2e-4)
+    if num_scales > 1:  # the pyramid rule matters: the other rule's reference is well outside the tolerance
+        other = _torch_photometric(target, neighbours, depth, _camera(), T, num_scales,
+                                   "area" if downscale == "bilinear" else "bilinear")
+        assert float(np.max(np.abs(other - expected))) > 1e-3
+
+
+def test_photometric_loss_defaults_to_the_bilinear_pyramid_and_rejects_other_rules():
+    rng = np.random.default_rng(7)
+    target = _smooth_images(rng, (B, H, W, 3))
+    neighbours = _smooth_images(rng, (B, 2, H, W, 3))
+    depth = rng.uniform(2.0, 20.0, size=(B, H, W, 1)).astype(np.float32)
+    T = _poses(rng)
+    key = jax.random.PRNGKey(3)
+    default = _photometric(target, neighbours, depth, _camera(), T, key, num_scales=3)
+    np.testing.assert_array_equal(default, _photometric(target, neighbours, depth, _camera(), T, key, num_scales=3,
+                                                        downscale="bilinear"))
+    with pytest.raises(ValueError, match="downscale"):
+        losses.photometric_loss(target, neighbours, depth, _camera(), T, key, num_scales=3, downscale="nearest")
 
 
 def test_photometric_loss_jit_matches_eager_and_samples_are_independent():
