@@ -148,7 +148,7 @@ def photometric_and_smoothness(frames: jax.Array, depth: jax.Array, disp: jax.Ar
     target = frames[:, 1]
     neighbours = jnp.stack([frames[:, 0], frames[:, 2]], axis=1)
     pe = losses.photometric_loss(target, neighbours, depth, intrinsics(k), poses, key,
-                                 num_scales=s.num_scales)
+                                 num_scales=s.num_scales, downscale=s.photometric_downscale)
     sm = losses.smoothness_loss(disp, target)
     return pe, sm
 
