@@ -6,9 +6,11 @@ import os
 import cv2
 import numpy as np
 import pytest
+from PIL import Image
 
 from codeps_jax.classes import CLASS_NAMES, SKY
 from codeps_jax.data import labels, loaders, synthetic, writers
+from codeps_jax.data.sample import Sample, resize_sample
 from codeps_jax.data.datasets import open_dataset
 from codeps_jax.errors import BadFrameError, UserError
 
@@ -92,7 +94,12 @@ def test_cityscapes_resize_rescales_intrinsics(tmp_path, seq):
     assert item.frames.shape == (3, 16, 32, 3) and item.semantic.shape == (16, 32)
     fx, fy, cx, cy = seq["intrinsics"]
     np.testing.assert_allclose(item.intrinsics, (fx / 2, fy / 2, cx / 2, cy / 2))
-    np.testing.assert_array_equal(item.semantic, seq["semantic"][1][1::2, 1::2])
+    # the release's cv2.INTER_NEAREST: the top-left pixel of each 2x2 block
+    np.testing.assert_array_equal(item.semantic, seq["semantic"][1][::2, ::2])
+    np.testing.assert_array_equal(item.instance, seq["instance"][1][::2, ::2])
+    for t in range(3):   # every frame of the triplet with Pillow's Lanczos filter
+        ref = Image.fromarray(seq["rgb"][t]).resize((32, 16), Image.Resampling.LANCZOS)
+        np.testing.assert_array_equal(item.frames[t], np.asarray(ref))
 
 
 def test_kitti360_round_trip(tmp_path, seq):
@@ -124,6 +131,60 @@ def test_kitti360_round_trip(tmp_path, seq):
     assert small.depth.shape == (16, 32) and (small.depth > 0).any()
     counts = ds.class_pixel_counts()
     assert counts[1].sum() == 0 and counts[0].sum() == 32 * 64
+
+
+# --- resizing -----------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("src,dst", [((32, 64), (16, 32)), ((37, 53), (20, 71)),
+                                     ((30, 40), (45, 40)), ((7, 9), (64, 3))])
+def test_resize_image_is_pillow_lanczos(src, dst):
+    img = np.random.default_rng(sum(src)).integers(0, 256, src + (3,), dtype=np.uint8)
+    out = loaders.resize_image(img, dst)
+    ref = np.asarray(Image.fromarray(img).resize(dst[::-1], Image.Resampling.LANCZOS))
+    assert out.dtype == np.uint8 and out.shape == dst + (3,)
+    np.testing.assert_array_equal(out, ref)
+    assert loaders.resize_image(img, src) is img
+
+
+@pytest.mark.parametrize("src,dst", [((376, 1408), (384, 1408)), ((1024, 16), (512, 8)),
+                                     ((2, 3), (98, 147)), ((50, 60), (17, 23))])
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.int32, np.float32, np.int64])
+def test_resize_labels_is_cv2_inter_nearest(src, dst, dtype):
+    rng = np.random.default_rng(src[0] * dst[0])
+    lab = rng.integers(0, 30000, src).astype(dtype)
+    out = loaders.resize_labels(lab, dst)
+    # cv2 maps int64 to int32; the labels fit, and ours keeps the dtype
+    ref = cv2.resize(lab.astype(np.int32) if dtype == np.int64 else lab, dst[::-1],
+                     interpolation=cv2.INTER_NEAREST)
+    assert out.dtype == dtype and out.shape == dst
+    np.testing.assert_array_equal(out, ref)
+
+
+def test_resize_sample_keeps_labels_intrinsics_and_triplet_consistent():
+    h, w = 40, 64
+    img = np.zeros((h, w, 3), np.uint8)
+    img[:, 23:] = 255                         # a vertical edge between columns 22 and 23
+    img[27:] = 0                              # a horizontal edge between rows 26 and 27
+    lab = (img[..., 0] > 127).astype(np.uint8)
+    frames = np.stack([img, img[:, ::-1], img])
+    k = (50.0, 51.0, 31.5, 19.5)
+    s = Sample(frames=frames, intrinsics=k, semantic=lab, instance=lab.astype(np.int32) * 9001,
+               depth=lab.astype(np.float32) * 7)
+    for hw in [(20, 32), (30, 48), (60, 100), (40, 48)]:
+        r = resize_sample(s, hw)
+        sy, sx = hw[0] / h, hw[1] / w
+        np.testing.assert_allclose(r.intrinsics, (50 * sx, 51 * sy, 31.5 * sx, 19.5 * sy))
+        for t in range(3):   # each frame resized alone, with the one RGB resize
+            np.testing.assert_array_equal(r.frames[t], loaders.resize_image(frames[t], hw))
+        np.testing.assert_array_equal(r.frames[0], r.frames[2])
+        np.testing.assert_array_equal(r.instance, r.semantic.astype(np.int32) * 9001)
+        np.testing.assert_array_equal(r.depth, r.semantic.astype(np.float32) * 7)
+        # the label edges sit where the image's edges do, within one pixel of the feed size
+        bright = r.frames[1][..., 0][:, ::-1] > 127
+        edge_col, edge_row = 23 * sx, 27 * sy
+        near = (np.abs(np.arange(hw[1]) + 0.5 - edge_col)[None, :] <= 1.0) | \
+            (np.abs(np.arange(hw[0]) + 0.5 - edge_row)[:, None] <= 1.0)
+        np.testing.assert_array_equal(r.semantic.astype(bool)[~near], bright[~near])
 
 
 @pytest.mark.parametrize("layout", ["vip", "release"])

@@ -5,6 +5,7 @@ import os
 import cv2
 import numpy as np
 import pytest
+from PIL import Image
 
 from codeps_jax.data import synthetic
 from codeps_jax.data.datasets import open_dataset
@@ -36,6 +37,9 @@ def test_folder_stream_triplets_and_resize(tmp_path, frames):
     small = open_dataset("folder", root=str(tmp_path), intrinsics=K, hw=(16, 32))[2]
     assert small.frames.shape == (3, 16, 32, 3)
     assert small.intrinsics == (35.0, 35.0, 15.75, 7.75)
+    for t in range(3):   # every frame of the triplet with Pillow's Lanczos filter (the release)
+        ref = Image.fromarray(frames[2 + t]).resize((32, 16), Image.Resampling.LANCZOS)
+        np.testing.assert_array_equal(small.frames[t], np.asarray(ref))
 
 
 @pytest.mark.parametrize("corruption", ["garbage", "zero_bytes", "truncated_png", "truncated_jpg"])

@@ -5,9 +5,10 @@ both neighbours), ``name`` and ``class_pixel_counts()``. A problem with one fram
 `BadFrameError` naming the file; a problem with the whole dataset (missing root, no frames,
 malformed calibration) raises `UserError` at construction.
 
-Resizing to ``hw``: images INTER_AREA when shrinking and INTER_LINEAR when enlarging, labels and
-depth nearest at pixel centres (unknown depth stays 0), intrinsics fx' = fx * W'/W, cx' = cx * W'/W
-(the `geometry.Intrinsics.rescale` rule); KITTI-360 LiDAR is projected straight into the feed size.
+Resizing to ``hw`` (the release's rules): images with Pillow's Lanczos filter, labels, instance
+ids and depth with cv2.INTER_NEAREST (unknown depth stays 0), intrinsics fx' = fx * W'/W,
+cx' = cx * W'/W (the `geometry.Intrinsics.rescale` rule); the whole frame is resized, never
+cropped. KITTI-360 LiDAR is projected straight into the feed size.
 """
 
 from __future__ import annotations

@@ -6,6 +6,7 @@ import dataclasses
 
 import cv2
 import numpy as np
+from PIL import Image
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,23 +58,37 @@ class Sample:
 
 
 def resize_image(img: np.ndarray, hw) -> np.ndarray:
-    """uint8 [H, W, 3] -> [h, w, 3]: INTER_AREA when shrinking, INTER_LINEAR when enlarging."""
+    """uint8 [H, W, 3] RGB -> [h, w, 3] with Pillow's Lanczos filter (antialiased when shrinking).
+
+    The release's rule (torchvision ``Resize(..., LANCZOS)`` on PIL images, i.e. Pillow's
+    ``Image.resize``); the one RGB resize of the project: every loader, stream and `resize_sample`.
+    """
     if hw is None or tuple(img.shape[:2]) == tuple(hw):
         return img
-    h, w = hw
-    shrink = h * w < img.shape[0] * img.shape[1]
-    return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    h, w = (int(v) for v in hw)
+    out = Image.fromarray(np.ascontiguousarray(img, np.uint8)).resize(
+        (w, h), Image.Resampling.LANCZOS)
+    return np.asarray(out, np.uint8).copy()
+
+
+def _nearest_index(n_in: int, n_out: int) -> np.ndarray:
+    # The source index cv2.INTER_NEAREST takes for each output index (floor(i * n_in / n_out) in
+    # cv2's double arithmetic), read off cv2 itself so that the two never disagree.
+    src = np.arange(n_in, dtype=np.int32)[:, None]
+    return cv2.resize(src, (1, n_out), interpolation=cv2.INTER_NEAREST)[:, 0].astype(np.int64)
 
 
 def resize_labels(labels: np.ndarray, hw) -> np.ndarray:
-    """Nearest-neighbour resize at pixel centres (any dtype): labels, instance ids, sparse depth."""
+    """Nearest-neighbour resize (any dtype, [H, W, ...]): labels, instance ids, sparse depth.
+
+    The release's rule, cv2.INTER_NEAREST: output pixel i takes source pixel floor(i * H / h)
+    (the top-left one of its footprint, not the centre one), in rows and columns alike.
+    """
     if hw is None or tuple(labels.shape[:2]) == tuple(hw):
         return labels
     h, w = hw
-    rows = np.minimum(((np.arange(h) + 0.5) * labels.shape[0] / h).astype(np.int64),
-                      labels.shape[0] - 1)
-    cols = np.minimum(((np.arange(w) + 0.5) * labels.shape[1] / w).astype(np.int64),
-                      labels.shape[1] - 1)
+    rows = _nearest_index(labels.shape[0], int(h))
+    cols = _nearest_index(labels.shape[1], int(w))
     return np.ascontiguousarray(labels[rows][:, cols])
 
 
@@ -87,7 +102,7 @@ def rescale_intrinsics(k, old_hw, new_hw) -> tuple[float, float, float, float]:
 
 
 def resize_sample(sample: Sample, hw) -> Sample:
-    """The sample at feed size `hw` (images area/linear, labels and depth nearest, K rescaled)."""
+    """The sample at feed size `hw` (frames Lanczos, labels and depth nearest, K rescaled)."""
     if hw is None or sample.hw == tuple(hw):
         return sample
     nearest = lambda a: None if a is None else resize_labels(a, hw)
