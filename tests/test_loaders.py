@@ -122,7 +122,8 @@ def test_kitti360_round_trip(tmp_path, seq):
         sub = np.zeros((32, 64), bool)
         sub[::2, ::2] = True
         gt = seq["depth"][t]
-        expect = sub & (gt > 0)
+        expect = sub & (gt > 0) & (gt < 80)   # the release keeps LiDAR points under 80 m
+        assert (sub & (gt >= 80)).any()
         np.testing.assert_array_equal(item.depth > 0, expect)
         np.testing.assert_allclose(item.depth[expect], gt[expect], rtol=1e-5)
     listing = tmp_path / "data_2d_semantics" / "train" / "2013_05_28_drive_train_frames.txt"
@@ -185,6 +186,45 @@ def test_resize_sample_keeps_labels_intrinsics_and_triplet_consistent():
         near = (np.abs(np.arange(hw[1]) + 0.5 - edge_col)[None, :] <= 1.0) | \
             (np.abs(np.arange(hw[0]) + 0.5 - edge_row)[:, None] <= 1.0)
         np.testing.assert_array_equal(r.semantic.astype(bool)[~near], bright[~near])
+
+
+def test_kitti360_lidar_depth_at_native_size_then_nearest_as_the_release(tmp_path, seq):
+    drive = "d"
+    writers.write_kitti360(seq, str(tmp_path), drive=drive, lidar_stride=3)
+    scan = tmp_path / "data_3d_raw" / drive / "velodyne_points" / "data" / "0000000002.bin"
+    pts = np.fromfile(scan, np.float32).reshape(-1, 4)
+    # points behind the first ones of their pixels (farther along the same rays), later in the scan
+    c2v = np.vstack([np.loadtxt(tmp_path / "calibration" / "calib_cam_to_velo.txt").reshape(3, 4),
+                     [0, 0, 0, 1]])
+    origin = c2v[:3, 3]
+    extra = pts[::5].copy()
+    extra[:, :3] = origin + (extra[:, :3] - origin) * 1.5
+    np.concatenate([pts, extra]).astype(np.float32).tofile(scan)
+    # the release's rule, point by point: native-size projection with K, 0 < z < 80, last wins
+    calib = {}
+    for line in (tmp_path / "calibration" / "perspective.txt").read_text().splitlines():
+        key, _, vals = line.partition(":")
+        calib[key] = np.array(vals.split(), float)
+    rect = np.eye(4)
+    rect[:3, :3] = calib["R_rect_00"].reshape(3, 3)
+    k = calib["P_rect_00"].reshape(3, 4)[:, :3]
+    cloud = np.fromfile(scan, np.float32).reshape(-1, 4).astype(np.float64)
+    cloud[:, 3] = 1
+    cam = (rect @ np.linalg.inv(c2v) @ cloud.T)[:3]
+    native = np.zeros((32, 64))
+    for x, y, z in (k @ cam).T:
+        u, v = int(np.round(x / abs(z))), int(np.round(y / abs(z)))
+        if 0 <= u < 64 and 0 <= v < 32 and 0 < z < 80:
+            native[v, u] = z
+    for hw in [None, (44, 64), (16, 48)]:
+        depth = loaders.Kitti360Stream(str(tmp_path), drive, hw)[1].depth
+        expect = native if hw is None else cv2.resize(native, hw[::-1],
+                                                      interpolation=cv2.INTER_NEAREST)
+        np.testing.assert_allclose(depth, expect, rtol=1e-6)
+    first = loaders.Kitti360Stream(str(tmp_path), drive)[1].depth
+    gt = seq["depth"][2]
+    farther = (first > 0) & (first > gt * 1.2)      # the later, farther points won their pixels
+    assert farther.sum() >= 10
 
 
 @pytest.mark.parametrize("layout", ["vip", "release"])

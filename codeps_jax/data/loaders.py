@@ -8,7 +8,7 @@ malformed calibration) raises `UserError` at construction.
 Resizing to ``hw`` (the release's rules): images with Pillow's Lanczos filter, labels, instance
 ids and depth with cv2.INTER_NEAREST (unknown depth stays 0), intrinsics fx' = fx * W'/W,
 cx' = cx * W'/W (the `geometry.Intrinsics.rescale` rule); the whole frame is resized, never
-cropped. KITTI-360 LiDAR is projected straight into the feed size.
+cropped. KITTI-360 LiDAR is projected at the native image size and then resized like a label map.
 """
 
 from __future__ import annotations
@@ -311,8 +311,10 @@ class Kitti360Stream(_Labelled):
     numbers; the neighbours must be frames f-1 and f+1, else BadFrameError); semantics and
     instances from ``data_2d_semantics/train/{drive}/image_00/{semantic,instance}`` where they
     exist (None elsewhere), depth by projecting ``data_3d_raw/{drive}/velodyne_points/data``
-    with ``calib_cam_to_velo.txt``, ``R_rect_00`` and ``P_rect_00`` (nearest point per pixel;
-    None when there is no scan). Intrinsics: fx = P[0,0], fy = P[1,1], cx = P[0,2], cy = P[1,2].
+    with ``calib_cam_to_velo.txt``, ``R_rect_00`` and K = ``P_rect_00[:, :3]`` into the native
+    image (points with 0 < z < 80 m; where several points hit one pixel the last of the scan
+    wins), then resized nearest to the feed size; None when there is no scan. Intrinsics:
+    fx = P[0,0], fy = P[1,1], cx = P[0,2], cy = P[1,2].
     """
 
     def __init__(self, root: str, drive: str, hw=None, *, cache_dir: str | None = None):
@@ -398,20 +400,16 @@ class Kitti360Stream(_Labelled):
         pts = raw.reshape(-1, 4)[:, :3].astype(np.float64)
         cam = pts @ self._velo_to_cam[:3, :3].T + self._velo_to_cam[:3, 3]
         rect = cam @ self.r_rect.T
-        sy, sx = hw[0] / size[0], hw[1] / size[1]
-        p = self.p_rect * np.array([[sx], [sy], [1.0]])
-        proj = rect @ p[:, :3].T + p[:, 3]
-        z = rect[:, 2]
-        ok = z > 0.1
+        proj = rect @ self.p_rect[:, :3].T
+        z = proj[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
-            u = np.round(proj[:, 0] / proj[:, 2])
-            v = np.round(proj[:, 1] / proj[:, 2])
-        ok &= (u >= 0) & (u < hw[1]) & (v >= 0) & (v < hw[0])
-        u, v, z = u[ok].astype(np.int64), v[ok].astype(np.int64), z[ok]
-        depth = np.zeros(hw, np.float32)
-        order = np.argsort(-z)                 # far first: the nearest point of a pixel wins
-        depth[v[order], u[order]] = z[order]
-        return depth
+            u = np.round(proj[:, 0] / np.abs(z))
+            v = np.round(proj[:, 1] / np.abs(z))
+        ok = (z > 0) & (z < _LIDAR_MAX_DEPTH)
+        ok &= (u >= 0) & (u < size[1]) & (v >= 0) & (v < size[0])
+        depth = np.zeros(size, np.float32)
+        depth[v[ok].astype(np.int64), u[ok].astype(np.int64)] = z[ok]   # scan order: last wins
+        return resize_labels(depth, hw)
 
     def __getitem__(self, i: int) -> Sample:
         j = self._index(i)
@@ -437,8 +435,11 @@ class Kitti360Stream(_Labelled):
             semantic = resize_labels(semantic, self.hw)
         return Sample(frames=frames, intrinsics=rescale_intrinsics(self._k, size, hw),
                       semantic=semantic, instance=instance,
-                      depth=self._lidar_depth(frame, size, hw),
+                      depth=self._lidar_depth(frame, size, self.hw),
                       name=f"{self.drive}/{frame:010d}", domain=self.domain)
+
+
+_LIDAR_MAX_DEPTH = 80.0  # metres; farther LiDAR points are left out of the KITTI-360 depth
 
 
 # ----------------------------------------------------------------------------------------------
