@@ -106,7 +106,7 @@ def test_kitti360_round_trip(tmp_path, seq):
     drive = "2013_05_28_drive_0003_sync"
     writers.write_kitti360(seq, str(tmp_path), drive=drive, first_frame=250,
                            label_frames=[1, 3], lidar_stride=2)
-    ds = loaders.Kitti360Stream(str(tmp_path), drive)
+    ds = loaders.Kitti360Stream(str(tmp_path), drive, small_instance_area=0)   # keep all
     assert len(ds) == 3 and ds.frame_numbers == [251, 252, 253]
     assert [ds.is_labelled(i) for i in range(3)] == [True, False, True]
     for i in range(3):
@@ -132,6 +132,97 @@ def test_kitti360_round_trip(tmp_path, seq):
     assert small.depth.shape == (16, 32) and (small.depth > 0).any()
     counts = ds.class_pixel_counts()
     assert counts[1].sum() == 0 and counts[0].sum() == 32 * 64
+
+
+# --- KITTI-360 evaluation labels ----------------------------------------------------------------
+
+def _release_eval_labels(sem_png, inst_png, hw, area_full_res):
+    """The release's KITTI-360 evaluation labels, step by step in numpy/cv2 (uint16 arithmetic).
+
+    Returns (semantic_eval, void): labels resized with cv2.INTER_NEAREST, mapped to ours, and the
+    pixels of thing segments under 0.1 x the small-instance area scaled to the feed size voided.
+    """
+    semantic = cv2.imread(str(sem_png), cv2.IMREAD_GRAYSCALE)
+    instance = cv2.imread(str(inst_png), cv2.IMREAD_ANYDEPTH)
+    full_h, full_w = semantic.shape
+    h, w = hw
+    semantic = cv2.resize(semantic, (w, h), interpolation=cv2.INTER_NEAREST)
+    instance = cv2.resize(instance, (w, h), interpolation=cv2.INTER_NEAREST)
+    semantic_city = labels.map_cityscapes(semantic)
+    class_instance = instance.astype(np.uint16) - (semantic.astype(np.uint16) * np.uint16(1000))
+    thing = np.isin(semantic_city, labels.THING_IDS)
+    instance_city = np.zeros(instance.shape, np.uint16)
+    instance_city[thing] = (semantic_city[thing].astype(np.uint16) * np.uint16(1000)
+                            + class_instance[thing])
+    small_area = area_full_res * (h / full_h) * (w / full_w)
+    semantic_eval = semantic_city.copy()
+    ids, areas = np.unique(instance_city, return_counts=True)
+    for instance_id, area in zip(ids, areas):
+        if instance_id != 0 and area < small_area * .1:
+            semantic_eval[instance_city == instance_id] = 255
+    return semantic_eval, semantic_eval != semantic_city
+
+
+def _hand_labels():
+    """KITTI-360 semantic/instance PNG contents (32x64) with small, merged and unindexed things."""
+    sem = np.full((32, 64), 7, np.uint8)                      # road
+    sem[:6] = 23                                              # sky
+    sem[6:12, 40:64] = 11                                     # building
+    inst = sem.astype(np.uint16).copy()                       # stuff: the label id
+    def put(label, k, rows, cols):
+        sem[rows, cols] = label
+        inst[rows, cols] = label * 1000 + k if k is not None else label
+    put(26, 1, slice(14, 26), slice(2, 14))                   # car, 144 px
+    put(26, 2, slice(14, 17), slice(20, 23))                  # car, 9 px
+    put(24, 3, slice(20, 22), slice(26, 29))                  # person, 6 px
+    put(24, 4, slice(20, 24), slice(20, 25))                  # person, 20 px (25 at 44 rows)
+    put(27, 8, slice(26, 29), slice(44, 50))                  # truck, 18 px (24 at 44 rows)
+    put(33, 5, slice(26, 30), slice(30, 33))                  # bicycle k=5, 12 px ...
+    put(32, 5, slice(26, 30), slice(33, 36))                  # ... motorcycle k=5: one 24 px segment
+    put(32, 6, slice(26, 30), slice(40, 43))                  # motorcycle k=6, 12 px
+    put(26, None, slice(14, 18), slice(48, 52))               # car without instance, 16 px
+    put(25, 7, slice(18, 30), slice(54, 62))                  # rider, 96 px
+    return sem, inst
+
+
+@pytest.mark.parametrize("case", ["hand_made_upscaled", "rendered_default_area"])
+def test_kitti360_eval_labels_void_small_instances_as_the_release(tmp_path, seq, case):
+    drive = "2013_05_28_drive_0000_sync"
+    if case == "rendered_default_area":   # a KITTI-like frame with one car over 409.6 px
+        seq = synthetic.render_sequence("target", 3, (64, 224), seed=1)
+    writers.write_kitti360(seq, str(tmp_path), drive=drive, label_frames=[1])
+    base = tmp_path / "data_2d_semantics" / "train" / drive / "image_00"
+    sem_png, inst_png = base / "semantic" / "0000000001.png", base / "instance" / "0000000001.png"
+    if case == "hand_made_upscaled":   # 376 -> 384 rows in KITTI-360; here 32 -> 44
+        sem, inst = _hand_labels()
+        cv2.imwrite(str(sem_png), sem)
+        cv2.imwrite(str(inst_png), inst)
+        hw, kwargs, area = (44, 64), {"small_instance_area": 180}, 180
+    else:                              # the release's 4096 at native size: 409.6 px voids
+        hw, kwargs, area = None, {}, 4096
+    ds = loaders.Kitti360Stream(str(tmp_path), drive, hw, **kwargs)
+    item, kept = ds[0], loaders.Kitti360Stream(str(tmp_path), drive, hw, small_instance_area=0)[0]
+    expected, void = _release_eval_labels(sem_png, inst_png, item.hw, area)
+    np.testing.assert_array_equal(item.semantic, expected)
+    assert void.any() and (kept.instance[~void] >= 1000).any()  # some voided, some kept
+    assert np.isin(kept.semantic[void], labels.THING_IDS).all()  # things only, never stuff
+    np.testing.assert_array_equal(item.instance, np.where(void, 0, kept.instance))
+    np.testing.assert_array_equal(kept.semantic, labels.map_cityscapes(
+        cv2.resize(cv2.imread(str(sem_png), cv2.IMREAD_GRAYSCALE), item.hw[::-1],
+                   interpolation=cv2.INTER_NEAREST)))
+    np.testing.assert_array_equal(ds.semantic(0), item.semantic)   # class statistics alike
+    if case == "hand_made_upscaled":
+        # threshold 0.1 * 180 * 44/32 = 24.75 px at the feed size; areas scale by 44/32 too
+        two_wheeler = kept.semantic == CLASS_NAMES.index("two_wheeler")
+        assert not void[two_wheeler & (kept.instance == kept.instance[37, 31])].any()  # merged 33
+        assert void[two_wheeler & (kept.instance == kept.instance[37, 41])].all()      # alone 16.5
+        person = kept.instance == kept.instance[28, 22]
+        assert person.sum() == 25 and not void[person].any()   # just over the threshold
+        truck = kept.instance == kept.instance[37, 45]
+        assert truck.sum() == 24 and void[truck].all()          # just under it
+        car = kept.semantic == CLASS_NAMES.index("car")
+        assert void[car & (kept.instance == 0)].all()       # the unindexed car pixels, 22 px
+        assert not void[car & (kept.instance == 11001)].any()
 
 
 # --- resizing -----------------------------------------------------------------------------------

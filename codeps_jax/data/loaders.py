@@ -22,7 +22,7 @@ import re
 import cv2
 import numpy as np
 
-from codeps_jax.classes import NUM_CLASSES
+from codeps_jax.classes import NUM_CLASSES, THING_IDS
 from codeps_jax.data.labels import map_cityscapes, map_instances, map_semkitti
 from codeps_jax.data.sample import Sample, rescale_intrinsics, resize_image, resize_labels
 from codeps_jax.errors import BadFrameError, UserError
@@ -315,11 +315,22 @@ class Kitti360Stream(_Labelled):
     image (points with 0 < z < 80 m; where several points hit one pixel the last of the scan
     wins), then resized nearest to the feed size; None when there is no scan. Intrinsics:
     fx = P[0,0], fy = P[1,1], cx = P[0,2], cy = P[1,2].
+
+    The labels are evaluation labels (the release's ``semantic_eval``): a thing segment -- the
+    pixels of one of our thing classes with one KITTI-360 instance index, measured at the feed
+    size -- smaller than 0.1 x ``small_instance_area`` x (h / H) x (w / W) pixels (H, W the
+    native image size) is voided: semantic 255 and instance 0 there.
+
+    Args:
+      small_instance_area: the small-instance area at the native image size (the release's
+        ``small_instance_area_full_res``, 4096); 0 keeps every instance.
     """
 
-    def __init__(self, root: str, drive: str, hw=None, *, cache_dir: str | None = None):
+    def __init__(self, root: str, drive: str, hw=None, *, cache_dir: str | None = None,
+                 small_instance_area: float = 4096):
         self.root, self.drive, self.hw = root, drive, _check_hw(hw)
         self.cache_dir = cache_dir
+        self.small_instance_area = float(small_instance_area)
         _require_dir(root, "KITTI-360 root")
         img_dir = _require_dir(os.path.join(root, "data_2d_raw", drive, "image_00", "data_rect"),
                                f"image folder of drive {drive!r}")
@@ -381,10 +392,40 @@ class Kitti360Stream(_Labelled):
         return os.path.exists(self._label_paths(self._frames[self._index(i)])[0])
 
     def semantic(self, i: int) -> np.ndarray | None:
-        sem_path, _ = self._label_paths(self._frames[self._index(i)])
+        return self._labels(self._frames[self._index(i)], None)[0]
+
+    def identity(self) -> str:
+        return f"{super().identity()}|void<{0.1 * self.small_instance_area:g}"
+
+    def _labels(self, frame: int, size) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """The evaluation labels of a frame at the feed size: (semantic, instance or None).
+
+        ``size``: the native image size the label files must have (None: theirs).
+        """
+        sem_path, inst_path = self._label_paths(frame)
         if not os.path.exists(sem_path):
-            return None
-        return resize_labels(map_cityscapes(read_png16(sem_path, dtypes=(np.uint8,))), self.hw)
+            return None, None
+        label_ids = read_png16(sem_path, dtypes=(np.uint8,))
+        size = label_ids.shape if size is None else tuple(size)
+        _check_label(sem_path, label_ids, size)
+        raw = None
+        if os.path.exists(inst_path):
+            raw = read_png16(inst_path).astype(np.int64)
+            _check_label(inst_path, raw, size)
+            raw = resize_labels(raw, self.hw)
+        # Resized first, then mapped (the release's order; nearest resizing commutes with maps).
+        label_ids = resize_labels(label_ids, self.hw)
+        semantic = map_cityscapes(label_ids)
+        if raw is None:
+            return semantic, None
+        instance = map_instances(semantic, raw, np.where(raw >= 1000, raw % 1000, -1))
+        if self.small_instance_area > 0:
+            h, w = semantic.shape
+            area = self.small_instance_area * (h / size[0]) * (w / size[1])
+            void = _small_segments(semantic, label_ids, raw, 0.1 * area)
+            semantic = np.where(void, np.uint8(255), semantic)
+            instance = np.where(void, 0, instance).astype(np.int32)
+        return semantic, instance
 
     def _lidar_depth(self, frame: int, size, hw) -> np.ndarray | None:
         if self._velo_to_cam is None:
@@ -421,18 +462,7 @@ class Kitti360Stream(_Labelled):
                 raise BadFrameError(f"{missing}: missing neighbour of frame {self._files[j]}")
         frames, size = _triplet(self._files[j - 1:j + 2], self.hw)
         hw = self.hw or size
-        sem_path, inst_path = self._label_paths(frame)
-        semantic = instance = None
-        if os.path.exists(sem_path):
-            label_ids = read_png16(sem_path, dtypes=(np.uint8,))
-            _check_label(sem_path, label_ids, size)
-            semantic = map_cityscapes(label_ids)
-            if os.path.exists(inst_path):
-                raw = read_png16(inst_path).astype(np.int64)
-                _check_label(inst_path, raw, size)
-                instance = resize_labels(
-                    map_instances(semantic, raw, np.where(raw >= 1000, raw % 1000, -1)), self.hw)
-            semantic = resize_labels(semantic, self.hw)
+        semantic, instance = self._labels(frame, size)
         return Sample(frames=frames, intrinsics=rescale_intrinsics(self._k, size, hw),
                       semantic=semantic, instance=instance,
                       depth=self._lidar_depth(frame, size, self.hw),
@@ -440,6 +470,30 @@ class Kitti360Stream(_Labelled):
 
 
 _LIDAR_MAX_DEPTH = 80.0  # metres; farther LiDAR points are left out of the KITTI-360 depth
+
+
+def _small_segments(semantic: np.ndarray, label_ids: np.ndarray, raw_instance: np.ndarray,
+                   min_area: float) -> np.ndarray:
+    """bool [H, W]: the pixels of KITTI-360 thing segments with fewer than ``min_area`` pixels.
+
+    A segment is the set of pixels of one of our thing classes (``semantic``) with one KITTI-360
+    instance index ``raw_instance - label_ids * 1000`` -- so motorcycle and bicycle instances of
+    the same index form one two-wheeler segment, and the thing pixels without an instance
+    (``raw_instance < 1000``) one segment per KITTI-360 label, as in the release.
+
+    Args:
+      semantic: uint8 [H, W], our classes; label_ids: [H, W] KITTI-360 (Cityscapes) label ids;
+      raw_instance: [H, W] the instance PNG's values; all at the size the area is measured at.
+    """
+    things = np.isin(semantic, THING_IDS)
+    out = np.zeros(semantic.shape, bool)
+    if not things.any():
+        return out
+    index = raw_instance[things].astype(np.int64) - label_ids[things].astype(np.int64) * 1000
+    key = semantic[things].astype(np.int64) * (1 << 32) + index
+    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    out[things] = (counts < min_area)[inverse.ravel()]
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
