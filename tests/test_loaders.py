@@ -6,9 +6,11 @@ import os
 import cv2
 import numpy as np
 import pytest
+from PIL import Image
 
 from codeps_jax.classes import CLASS_NAMES, SKY
 from codeps_jax.data import labels, loaders, synthetic, writers
+from codeps_jax.data.sample import Sample, resize_sample
 from codeps_jax.data.datasets import open_dataset
 from codeps_jax.errors import BadFrameError, UserError
 
@@ -92,14 +94,19 @@ def test_cityscapes_resize_rescales_intrinsics(tmp_path, seq):
     assert item.frames.shape == (3, 16, 32, 3) and item.semantic.shape == (16, 32)
     fx, fy, cx, cy = seq["intrinsics"]
     np.testing.assert_allclose(item.intrinsics, (fx / 2, fy / 2, cx / 2, cy / 2))
-    np.testing.assert_array_equal(item.semantic, seq["semantic"][1][1::2, 1::2])
+    # the release's cv2.INTER_NEAREST: the top-left pixel of each 2x2 block
+    np.testing.assert_array_equal(item.semantic, seq["semantic"][1][::2, ::2])
+    np.testing.assert_array_equal(item.instance, seq["instance"][1][::2, ::2])
+    for t in range(3):   # every frame of the triplet with Pillow's Lanczos filter
+        ref = Image.fromarray(seq["rgb"][t]).resize((32, 16), Image.Resampling.LANCZOS)
+        np.testing.assert_array_equal(item.frames[t], np.asarray(ref))
 
 
 def test_kitti360_round_trip(tmp_path, seq):
     drive = "2013_05_28_drive_0003_sync"
     writers.write_kitti360(seq, str(tmp_path), drive=drive, first_frame=250,
                            label_frames=[1, 3], lidar_stride=2)
-    ds = loaders.Kitti360Stream(str(tmp_path), drive)
+    ds = loaders.Kitti360Stream(str(tmp_path), drive, small_instance_area=0)   # keep all
     assert len(ds) == 3 and ds.frame_numbers == [251, 252, 253]
     assert [ds.is_labelled(i) for i in range(3)] == [True, False, True]
     for i in range(3):
@@ -115,7 +122,8 @@ def test_kitti360_round_trip(tmp_path, seq):
         sub = np.zeros((32, 64), bool)
         sub[::2, ::2] = True
         gt = seq["depth"][t]
-        expect = sub & (gt > 0)
+        expect = sub & (gt > 0) & (gt < 80)   # the release keeps LiDAR points under 80 m
+        assert (sub & (gt >= 80)).any()
         np.testing.assert_array_equal(item.depth > 0, expect)
         np.testing.assert_allclose(item.depth[expect], gt[expect], rtol=1e-5)
     listing = tmp_path / "data_2d_semantics" / "train" / "2013_05_28_drive_train_frames.txt"
@@ -124,6 +132,190 @@ def test_kitti360_round_trip(tmp_path, seq):
     assert small.depth.shape == (16, 32) and (small.depth > 0).any()
     counts = ds.class_pixel_counts()
     assert counts[1].sum() == 0 and counts[0].sum() == 32 * 64
+
+
+# --- KITTI-360 evaluation labels ----------------------------------------------------------------
+
+def _release_eval_labels(sem_png, inst_png, hw, area_full_res):
+    """The release's KITTI-360 evaluation labels, step by step in numpy/cv2 (uint16 arithmetic).
+
+    Returns (semantic_eval, void): labels resized with cv2.INTER_NEAREST, mapped to ours, and the
+    pixels of thing segments under 0.1 x the small-instance area scaled to the feed size voided.
+    """
+    semantic = cv2.imread(str(sem_png), cv2.IMREAD_GRAYSCALE)
+    instance = cv2.imread(str(inst_png), cv2.IMREAD_ANYDEPTH)
+    full_h, full_w = semantic.shape
+    h, w = hw
+    semantic = cv2.resize(semantic, (w, h), interpolation=cv2.INTER_NEAREST)
+    instance = cv2.resize(instance, (w, h), interpolation=cv2.INTER_NEAREST)
+    semantic_city = labels.map_cityscapes(semantic)
+    class_instance = instance.astype(np.uint16) - (semantic.astype(np.uint16) * np.uint16(1000))
+    thing = np.isin(semantic_city, labels.THING_IDS)
+    instance_city = np.zeros(instance.shape, np.uint16)
+    instance_city[thing] = (semantic_city[thing].astype(np.uint16) * np.uint16(1000)
+                            + class_instance[thing])
+    small_area = area_full_res * (h / full_h) * (w / full_w)
+    semantic_eval = semantic_city.copy()
+    ids, areas = np.unique(instance_city, return_counts=True)
+    for instance_id, area in zip(ids, areas):
+        if instance_id != 0 and area < small_area * .1:
+            semantic_eval[instance_city == instance_id] = 255
+    return semantic_eval, semantic_eval != semantic_city
+
+
+def _hand_labels():
+    """KITTI-360 semantic/instance PNG contents (32x64) with small, merged and unindexed things."""
+    sem = np.full((32, 64), 7, np.uint8)                      # road
+    sem[:6] = 23                                              # sky
+    sem[6:12, 40:64] = 11                                     # building
+    inst = sem.astype(np.uint16).copy()                       # stuff: the label id
+    def put(label, k, rows, cols):
+        sem[rows, cols] = label
+        inst[rows, cols] = label * 1000 + k if k is not None else label
+    put(26, 1, slice(14, 26), slice(2, 14))                   # car, 144 px
+    put(26, 2, slice(14, 17), slice(20, 23))                  # car, 9 px
+    put(24, 3, slice(20, 22), slice(26, 29))                  # person, 6 px
+    put(24, 4, slice(20, 24), slice(20, 25))                  # person, 20 px (25 at 44 rows)
+    put(27, 8, slice(26, 29), slice(44, 50))                  # truck, 18 px (24 at 44 rows)
+    put(33, 5, slice(26, 30), slice(30, 33))                  # bicycle k=5, 12 px ...
+    put(32, 5, slice(26, 30), slice(33, 36))                  # ... motorcycle k=5: one 24 px segment
+    put(32, 6, slice(26, 30), slice(40, 43))                  # motorcycle k=6, 12 px
+    put(26, None, slice(14, 18), slice(48, 52))               # car without instance, 16 px
+    put(25, 7, slice(18, 30), slice(54, 62))                  # rider, 96 px
+    return sem, inst
+
+
+@pytest.mark.parametrize("case", ["hand_made_upscaled", "rendered_default_area"])
+def test_kitti360_eval_labels_void_small_instances_as_the_release(tmp_path, seq, case):
+    drive = "2013_05_28_drive_0000_sync"
+    if case == "rendered_default_area":   # a KITTI-like frame with one car over 409.6 px
+        seq = synthetic.render_sequence("target", 3, (64, 224), seed=1)
+    writers.write_kitti360(seq, str(tmp_path), drive=drive, label_frames=[1])
+    base = tmp_path / "data_2d_semantics" / "train" / drive / "image_00"
+    sem_png, inst_png = base / "semantic" / "0000000001.png", base / "instance" / "0000000001.png"
+    if case == "hand_made_upscaled":   # 376 -> 384 rows in KITTI-360; here 32 -> 44
+        sem, inst = _hand_labels()
+        cv2.imwrite(str(sem_png), sem)
+        cv2.imwrite(str(inst_png), inst)
+        hw, kwargs, area = (44, 64), {"small_instance_area": 180}, 180
+    else:                              # the release's 4096 at native size: 409.6 px voids
+        hw, kwargs, area = None, {}, 4096
+    ds = loaders.Kitti360Stream(str(tmp_path), drive, hw, **kwargs)
+    item, kept = ds[0], loaders.Kitti360Stream(str(tmp_path), drive, hw, small_instance_area=0)[0]
+    expected, void = _release_eval_labels(sem_png, inst_png, item.hw, area)
+    np.testing.assert_array_equal(item.semantic, expected)
+    assert void.any() and (kept.instance[~void] >= 1000).any()  # some voided, some kept
+    assert np.isin(kept.semantic[void], labels.THING_IDS).all()  # things only, never stuff
+    np.testing.assert_array_equal(item.instance, np.where(void, 0, kept.instance))
+    np.testing.assert_array_equal(kept.semantic, labels.map_cityscapes(
+        cv2.resize(cv2.imread(str(sem_png), cv2.IMREAD_GRAYSCALE), item.hw[::-1],
+                   interpolation=cv2.INTER_NEAREST)))
+    np.testing.assert_array_equal(ds.semantic(0), item.semantic)   # class statistics alike
+    if case == "hand_made_upscaled":
+        # threshold 0.1 * 180 * 44/32 = 24.75 px at the feed size; areas scale by 44/32 too
+        two_wheeler = kept.semantic == CLASS_NAMES.index("two_wheeler")
+        assert not void[two_wheeler & (kept.instance == kept.instance[37, 31])].any()  # merged 33
+        assert void[two_wheeler & (kept.instance == kept.instance[37, 41])].all()      # alone 16.5
+        person = kept.instance == kept.instance[28, 22]
+        assert person.sum() == 25 and not void[person].any()   # just over the threshold
+        truck = kept.instance == kept.instance[37, 45]
+        assert truck.sum() == 24 and void[truck].all()          # just under it
+        car = kept.semantic == CLASS_NAMES.index("car")
+        assert void[car & (kept.instance == 0)].all()       # the unindexed car pixels, 22 px
+        assert not void[car & (kept.instance == 11001)].any()
+
+
+# --- resizing -----------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("src,dst", [((32, 64), (16, 32)), ((37, 53), (20, 71)),
+                                     ((30, 40), (45, 40)), ((7, 9), (64, 3))])
+def test_resize_image_is_pillow_lanczos(src, dst):
+    img = np.random.default_rng(sum(src)).integers(0, 256, src + (3,), dtype=np.uint8)
+    out = loaders.resize_image(img, dst)
+    ref = np.asarray(Image.fromarray(img).resize(dst[::-1], Image.Resampling.LANCZOS))
+    assert out.dtype == np.uint8 and out.shape == dst + (3,)
+    np.testing.assert_array_equal(out, ref)
+    assert loaders.resize_image(img, src) is img
+
+
+@pytest.mark.parametrize("src,dst", [((376, 1408), (384, 1408)), ((1024, 16), (512, 8)),
+                                     ((2, 3), (98, 147)), ((50, 60), (17, 23))])
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.int32, np.float32, np.int64])
+def test_resize_labels_is_cv2_inter_nearest(src, dst, dtype):
+    rng = np.random.default_rng(src[0] * dst[0])
+    lab = rng.integers(0, 30000, src).astype(dtype)
+    out = loaders.resize_labels(lab, dst)
+    # cv2 maps int64 to int32; the labels fit, and ours keeps the dtype
+    ref = cv2.resize(lab.astype(np.int32) if dtype == np.int64 else lab, dst[::-1],
+                     interpolation=cv2.INTER_NEAREST)
+    assert out.dtype == dtype and out.shape == dst
+    np.testing.assert_array_equal(out, ref)
+
+
+def test_resize_sample_keeps_labels_intrinsics_and_triplet_consistent():
+    h, w = 40, 64
+    img = np.zeros((h, w, 3), np.uint8)
+    img[:, 23:] = 255                         # a vertical edge between columns 22 and 23
+    img[27:] = 0                              # a horizontal edge between rows 26 and 27
+    lab = (img[..., 0] > 127).astype(np.uint8)
+    frames = np.stack([img, img[:, ::-1], img])
+    k = (50.0, 51.0, 31.5, 19.5)
+    s = Sample(frames=frames, intrinsics=k, semantic=lab, instance=lab.astype(np.int32) * 9001,
+               depth=lab.astype(np.float32) * 7)
+    for hw in [(20, 32), (30, 48), (60, 100), (40, 48)]:
+        r = resize_sample(s, hw)
+        sy, sx = hw[0] / h, hw[1] / w
+        np.testing.assert_allclose(r.intrinsics, (50 * sx, 51 * sy, 31.5 * sx, 19.5 * sy))
+        for t in range(3):   # each frame resized alone, with the one RGB resize
+            np.testing.assert_array_equal(r.frames[t], loaders.resize_image(frames[t], hw))
+        np.testing.assert_array_equal(r.frames[0], r.frames[2])
+        np.testing.assert_array_equal(r.instance, r.semantic.astype(np.int32) * 9001)
+        np.testing.assert_array_equal(r.depth, r.semantic.astype(np.float32) * 7)
+        # the label edges sit where the image's edges do, within one pixel of the feed size
+        bright = r.frames[1][..., 0][:, ::-1] > 127
+        edge_col, edge_row = 23 * sx, 27 * sy
+        near = (np.abs(np.arange(hw[1]) + 0.5 - edge_col)[None, :] <= 1.0) | \
+            (np.abs(np.arange(hw[0]) + 0.5 - edge_row)[:, None] <= 1.0)
+        np.testing.assert_array_equal(r.semantic.astype(bool)[~near], bright[~near])
+
+
+def test_kitti360_lidar_depth_at_native_size_then_nearest_as_the_release(tmp_path, seq):
+    drive = "d"
+    writers.write_kitti360(seq, str(tmp_path), drive=drive, lidar_stride=3)
+    scan = tmp_path / "data_3d_raw" / drive / "velodyne_points" / "data" / "0000000002.bin"
+    pts = np.fromfile(scan, np.float32).reshape(-1, 4)
+    # points behind the first ones of their pixels (farther along the same rays), later in the scan
+    c2v = np.vstack([np.loadtxt(tmp_path / "calibration" / "calib_cam_to_velo.txt").reshape(3, 4),
+                     [0, 0, 0, 1]])
+    origin = c2v[:3, 3]
+    extra = pts[::5].copy()
+    extra[:, :3] = origin + (extra[:, :3] - origin) * 1.5
+    np.concatenate([pts, extra]).astype(np.float32).tofile(scan)
+    # the release's rule, point by point: native-size projection with K, 0 < z < 80, last wins
+    calib = {}
+    for line in (tmp_path / "calibration" / "perspective.txt").read_text().splitlines():
+        key, _, vals = line.partition(":")
+        calib[key] = np.array(vals.split(), float)
+    rect = np.eye(4)
+    rect[:3, :3] = calib["R_rect_00"].reshape(3, 3)
+    k = calib["P_rect_00"].reshape(3, 4)[:, :3]
+    cloud = np.fromfile(scan, np.float32).reshape(-1, 4).astype(np.float64)
+    cloud[:, 3] = 1
+    cam = (rect @ np.linalg.inv(c2v) @ cloud.T)[:3]
+    native = np.zeros((32, 64))
+    for x, y, z in (k @ cam).T:
+        u, v = int(np.round(x / abs(z))), int(np.round(y / abs(z)))
+        if 0 <= u < 64 and 0 <= v < 32 and 0 < z < 80:
+            native[v, u] = z
+    for hw in [None, (44, 64), (16, 48)]:
+        depth = loaders.Kitti360Stream(str(tmp_path), drive, hw)[1].depth
+        expect = native if hw is None else cv2.resize(native, hw[::-1],
+                                                      interpolation=cv2.INTER_NEAREST)
+        np.testing.assert_allclose(depth, expect, rtol=1e-6)
+    first = loaders.Kitti360Stream(str(tmp_path), drive)[1].depth
+    gt = seq["depth"][2]
+    farther = (first > 0) & (first > gt * 1.2)      # the later, farther points won their pixels
+    assert farther.sum() >= 10
 
 
 @pytest.mark.parametrize("layout", ["vip", "release"])
