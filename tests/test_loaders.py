@@ -42,6 +42,29 @@ def test_cityscapes_table_matches_cityscapesscripts():
             assert ours == 255, label.name
 
 
+def test_kitti360_table_matches_kitti360scripts_and_the_releases_extra_classes():
+    k360 = pytest.importorskip("kitti360scripts.helpers.labels")
+    extra = {"wall": "building", "motorcycle": "two_wheeler", "bicycle": "two_wheeler",
+             "traffic sign": "traffic_sign", "garage": "building", "gate": "fence",
+             "smallpole": "pole"}
+    seen = 0
+    for label in k360.labels:
+        if label.id < 0:
+            continue
+        assert labels.KITTI360_LABEL_NAMES[label.id] == label.name
+        ours = labels.map_kitti360(np.array([label.id]))[0]
+        expected = extra.get(label.name, label.name)
+        if expected in CLASS_NAMES:
+            assert CLASS_NAMES[ours] == expected, label.name
+        else:
+            assert ours == 255, label.name
+        seen += 1
+    assert seen == len(labels.KITTI360_LABEL_NAMES) == 45
+    # Cityscapes has no ids above 33; on 0..33 the two tables agree.
+    np.testing.assert_array_equal(labels.map_kitti360(np.arange(34)),
+                                  labels.map_cityscapes(np.arange(34)))
+
+
 def test_semkitti_table_and_inverses():
     m = labels.map_semkitti(np.arange(19))
     assert m[8] == m[9] == CLASS_NAMES.index("road")

@@ -1,4 +1,4 @@
-"""Label tables: Cityscapes label ids and SemanticKITTI-DVPS class ids to our 14 classes, and back.
+"""Label tables: Cityscapes and KITTI-360 label ids and SemanticKITTI-DVPS class ids to our 14 classes, and back.
 
 The forward tables are numpy lookup tables with 256 entries (uint8 in, uint8 out, 255 = void); the
 inverse tables say which dataset id the writers use for each of our classes. Instance maps are
@@ -12,9 +12,9 @@ import numpy as np
 from codeps_jax.classes import CLASS_NAMES, IGNORE_LABEL, LABEL_DIVISOR, NUM_CLASSES, THING_IDS
 
 __all__ = [
-    "CLASS_NAMES", "THING_IDS", "IGNORE", "CITYSCAPES_TO_OURS", "SEMKITTI_TO_OURS",
-    "OURS_TO_CITYSCAPES", "OURS_TO_SEMKITTI", "CITYSCAPES_LABEL_NAMES", "SEMKITTI_CLASS_NAMES",
-    "map_cityscapes", "map_semkitti", "map_instances", "to_cityscapes_ids", "to_semkitti_ids",
+    "CLASS_NAMES", "THING_IDS", "IGNORE", "CITYSCAPES_TO_OURS", "KITTI360_TO_OURS",
+    "SEMKITTI_TO_OURS", "OURS_TO_CITYSCAPES", "OURS_TO_SEMKITTI", "CITYSCAPES_LABEL_NAMES",
+    "KITTI360_LABEL_NAMES", "SEMKITTI_CLASS_NAMES", "map_cityscapes", "map_kitti360", "map_semkitti", "map_instances", "to_cityscapes_ids", "to_semkitti_ids",
 ]
 
 IGNORE = IGNORE_LABEL
@@ -30,12 +30,23 @@ CITYSCAPES_LABEL_NAMES: dict[int, str] = {
     29: "caravan", 30: "trailer", 31: "train", 32: "motorcycle", 33: "bicycle",
 }
 
-# DESIGN §7: which Cityscapes label becomes which of our classes (everything else is void).
+# Which Cityscapes label becomes which of our classes (everything else is void).
 _CITYSCAPES_NAME_TO_OURS: dict[str, str] = {
     "road": "road", "sidewalk": "sidewalk", "building": "building", "wall": "building",
     "fence": "fence", "pole": "pole", "traffic sign": "traffic_sign", "vegetation": "vegetation",
     "terrain": "terrain", "sky": "sky", "person": "person", "rider": "rider", "car": "car",
     "truck": "truck", "motorcycle": "two_wheeler", "bicycle": "two_wheeler",
+}
+
+# KITTI-360 label ids (kitti360scripts/helpers/labels.py): Cityscapes' 0..33 and its own 34..44.
+KITTI360_LABEL_NAMES: dict[int, str] = {
+    **CITYSCAPES_LABEL_NAMES, 34: "garage", 35: "gate", 36: "stop", 37: "smallpole", 38: "lamp",
+    39: "trash bin", 40: "vending machine", 41: "box", 42: "unknown construction",
+    43: "unknown vehicle", 44: "unknown object",
+}
+# The release maps KITTI-360's garage, gate and smallpole into our classes as well.
+_KITTI360_NAME_TO_OURS: dict[str, str] = {
+    **_CITYSCAPES_NAME_TO_OURS, "garage": "building", "gate": "fence", "smallpole": "pole",
 }
 
 # SemanticKITTI's 19 training classes shifted to 0..18 (the SemKITTI-DVPS class PNGs).
@@ -86,6 +97,7 @@ def _build_inverse(name_to_id: dict[str, int], ours_to_name: dict[str, str | Non
 
 
 CITYSCAPES_TO_OURS: np.ndarray = _build_forward(CITYSCAPES_LABEL_NAMES, _CITYSCAPES_NAME_TO_OURS)
+KITTI360_TO_OURS: np.ndarray = _build_forward(KITTI360_LABEL_NAMES, _KITTI360_NAME_TO_OURS)
 SEMKITTI_TO_OURS: np.ndarray = _build_forward(dict(enumerate(SEMKITTI_CLASS_NAMES)),
                                               _SEMKITTI_NAME_TO_OURS)
 # Ours -> Cityscapes label id (void -> 0 "unlabeled"), ours -> SemKITTI class id (void/sky -> 255).
@@ -110,7 +122,7 @@ def _lookup(table: np.ndarray, ids: np.ndarray, what: str) -> np.ndarray:
 
 
 def map_cityscapes(label_ids: np.ndarray) -> np.ndarray:
-    """Maps Cityscapes label ids (``*_gtFine_labelIds.png``, KITTI-360 semantic PNGs) to ours.
+    """Maps Cityscapes label ids (``*_gtFine_labelIds.png``) to ours.
 
     Args:
       label_ids: integer array of any shape, values 0..255.
@@ -118,6 +130,18 @@ def map_cityscapes(label_ids: np.ndarray) -> np.ndarray:
       uint8 array of the same shape, our classes 0..13, 255 for void/ignored labels.
     """
     return _lookup(CITYSCAPES_TO_OURS, label_ids, "Cityscapes label")
+
+
+def map_kitti360(label_ids: np.ndarray) -> np.ndarray:
+    """Maps KITTI-360 label ids (its semantic PNGs) to ours: Cityscapes' table, and garage ->
+    building, gate -> fence, smallpole -> pole, as the release does.
+
+    Args:
+      label_ids: integer array of any shape, values 0..255.
+    Returns:
+      uint8 array of the same shape, our classes 0..13, 255 for void/ignored labels.
+    """
+    return _lookup(KITTI360_TO_OURS, label_ids, "KITTI-360 label")
 
 
 def map_semkitti(class_ids: np.ndarray) -> np.ndarray:

@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 
 from codeps_jax.classes import NUM_CLASSES, THING_IDS
-from codeps_jax.data.labels import map_cityscapes, map_instances, map_semkitti
+from codeps_jax.data.labels import map_cityscapes, map_instances, map_kitti360, map_semkitti
 from codeps_jax.data.sample import Sample, rescale_intrinsics, resize_image, resize_labels
 from codeps_jax.errors import BadFrameError, UserError
 
@@ -415,7 +415,7 @@ class Kitti360Stream(_Labelled):
             raw = resize_labels(raw, self.hw)
         # Resized first, then mapped (the release's order; nearest resizing commutes with maps).
         label_ids = resize_labels(label_ids, self.hw)
-        semantic = map_cityscapes(label_ids)
+        semantic = map_kitti360(label_ids)
         if raw is None:
             return semantic, None
         instance = map_instances(semantic, raw, np.where(raw >= 1000, raw % 1000, -1))
