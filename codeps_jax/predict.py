@@ -16,6 +16,7 @@ import numpy as np
 
 from codeps_jax import report, steps
 from codeps_jax.checkpoint import load_model
+from codeps_jax.data.sample import resize_image
 from codeps_jax.errors import BadFrameError, UserError
 
 log = logging.getLogger("codeps_jax")
@@ -92,7 +93,7 @@ def predict_files(checkpoint: Path, out: Path, *, image=None, folder=None, video
 
     def prepare(rgb):
         if size is not None:
-            rgb = cv2.resize(rgb, (size[1], size[0]), interpolation=cv2.INTER_AREA)
+            rgb = resize_image(rgb, size)
         return rgb, pad_to_multiple(rgb)
 
     items = list(_frames(image, folder, video)) if video is None else None
