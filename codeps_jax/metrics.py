@@ -208,24 +208,31 @@ def iou_from_confusion(
 ) -> tuple[np.ndarray, float]:
     """Per-class IoU and their mean over the classes present in the ground truth.
 
+    Excluded classes are removed from the evaluation as the release does: their rows (pixels
+    labelled with them) and their columns (pixels predicted as them) leave the confusion matrix,
+    so a pixel of class c predicted as an excluded class counts against neither.
+
     Args:
       confusion: [C, C] counts (rows ground truth, columns prediction).
-      exclude: classes left out of the mean (e.g. sky on SemanticKITTI).
+      exclude: classes not evaluated (e.g. sky on SemanticKITTI).
 
     Returns:
-      iou: [C] float64 in [0, 1], NaN for classes absent from the ground truth;
-      miou: mean of the non-NaN, non-excluded entries (NaN if none).
+      iou: [C] float64 in [0, 1], NaN for classes absent from the ground truth and for excluded ones;
+      miou: mean of the non-NaN entries (NaN if none).
     """
     confusion = np.asarray(confusion, np.float64)
     if confusion.ndim != 2 or confusion.shape[0] != confusion.shape[1]:
         raise ValueError(f"confusion must be [C, C], got shape {confusion.shape}")
+    excluded = [c for c in set(exclude) if 0 <= c < len(confusion)]
+    confusion = confusion.copy()
+    confusion[excluded, :] = 0
+    confusion[:, excluded] = 0
     tp = np.diag(confusion)
     gt_area = confusion.sum(1)
     union = gt_area + confusion.sum(0) - tp
     with np.errstate(invalid="ignore", divide="ignore"):
         iou = np.where(gt_area > 0, tp / union, np.nan)
-    counted = iou[[c for c in range(len(iou)) if c not in set(exclude)]]
-    counted = counted[~np.isnan(counted)]
+    counted = iou[~np.isnan(iou)]
     return iou, float(counted.mean()) if counted.size else float("nan")
 
 

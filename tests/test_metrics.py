@@ -200,9 +200,36 @@ def test_semantic_accumulator_known_answers():
     assert acc.result()["miou"] == pytest.approx((1 / 2 + 2 / 3 + 1 / 2) / 3)
     excluded = metrics.SemanticAccumulator(4, exclude=(1,))
     excluded.load_state_dict(json.loads(json.dumps(acc.state_dict())))
-    assert excluded.result()["miou"] == pytest.approx(0.5)
+    # Class 1 leaves rows and columns: the class-0 pixel predicted as 1 counts against nothing.
+    assert excluded.result()["miou"] == pytest.approx((1 + 1 / 2) / 2)
+    assert np.isnan(excluded.result()["iou"][1])
     with pytest.raises(ValueError, match="classes"):
         metrics.SemanticAccumulator(3).load_state_dict(acc.state_dict())
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_excluded_classes_leave_the_confusion_matrix_as_in_the_release(seed):
+    """The release's rule, in torch: ground-truth pixels of excluded classes are not counted, then
+    the excluded rows and columns are cut out of the confusion matrix before IoU = tp / union."""
+    torch = pytest.importorskip("torch")
+    rng = np.random.default_rng(seed)
+    c, exclude = 6, (2, 5)
+    gt = rng.integers(0, c, (3, 20, 30))
+    gt[rng.uniform(size=gt.shape) < 0.1] = 255
+    pred = np.where(rng.uniform(size=gt.shape) < 0.6, gt % c, rng.integers(0, c, gt.shape))
+    t_gt, t_pred = torch.tensor(gt), torch.tensor(pred)
+    valid = (t_gt != 255) & ~sum(t_gt == i for i in exclude).bool()
+    conf = torch.zeros(c * c, dtype=torch.int64)
+    conf.index_add_(0, t_gt[valid] * c + t_pred[valid], torch.ones(int(valid.sum()), dtype=torch.int64))
+    keep = torch.tensor([i for i in range(c) if i not in exclude])
+    conf = conf.view(c, c)[keep][:, keep].double()
+    expected = conf.diag() / (conf.sum(1) + conf.sum(0) - conf.diag())
+    acc = metrics.SemanticAccumulator(c, exclude=exclude)
+    acc.update(pred, gt)
+    result = acc.result()
+    np.testing.assert_allclose(np.asarray(result["iou"])[keep.numpy()], expected.numpy(), rtol=1e-12)
+    assert all(np.isnan(result["iou"][i]) for i in exclude)
+    assert result["miou"] == pytest.approx(float(expected.mean()), rel=1e-12)
 
 
 # --------------------------------------------------------------------------------------------------
