@@ -115,7 +115,7 @@ def test_photometric_loss_is_lowest_at_the_true_depth_and_pose():
     wrong = {"depth x1.5": float(loss(depth * 1.5, T)), "depth /1.5": float(loss(depth / 1.5, T)),
              "a 10 m plane": float(loss(np.full_like(depth, 10.0), T)),
              "no motion": float(loss(depth, np.broadcast_to(np.eye(4, dtype=np.float32), T.shape)))}
-    # measured: true 0.013, the others 0.019-0.035
+    # measured (bilinear pyramid): true 0.016, the others 0.0215-0.0385 (area: 0.013, 0.019-0.035)
     for name, value in wrong.items():
         assert true < 0.85 * value, (name, true, value)
 

@@ -171,7 +171,7 @@ _CS_NAME = re.compile(r"^(?P<city>.+)_(?P<seq>\d{6})_(?P<frame>\d{6})_gtFine_lab
 
 
 class CityscapesDataset(_Labelled):
-    """Cityscapes labelled frames with their sequence neighbours (DESIGN §7 layout).
+    """Cityscapes labelled frames with their sequence neighbours (the published layout).
 
     Item i is the i-th labelled frame (``gtFine/{split}/*/*_gtFine_labelIds.png``, sorted); its
     triplet comes from ``leftImg8bit_sequence`` (frame numbers +-1; a missing neighbour raises

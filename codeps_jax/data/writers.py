@@ -1,7 +1,7 @@
 """Writes a rendered synthetic sequence in the Cityscapes, KITTI-360 and SemKITTI-DVPS layouts.
 
 The loaders are tested on these files, so each writer follows the real dataset's file names,
-encodings and calibration formats (DESIGN §7). Images are written with cv2, which expects BGR.
+encodings and calibration formats. Images are written with cv2, which expects BGR.
 """
 
 from __future__ import annotations
