@@ -79,6 +79,12 @@ def class_frequencies(class_pixel_counts: np.ndarray, *, pixels_per_image: int |
     return per_class / total
 
 
+def _class_logits(frequencies: np.ndarray, temperature: float) -> np.ndarray:
+    if not temperature > 0 or not np.isfinite(temperature):
+        raise ValueError(f"temperature must be a positive finite number, got {temperature}")
+    return (1.0 - np.asarray(frequencies, dtype=np.float64)) / temperature
+
+
 def class_sampling_probabilities(frequencies: np.ndarray, temperature: float = 0.01) -> np.ndarray:
     """P(c) = softmax((1 - f_c) / T), computed with the max subtracted so small T cannot overflow.
 
@@ -88,12 +94,33 @@ def class_sampling_probabilities(frequencies: np.ndarray, temperature: float = 0
     Returns:
       float64 [C], sums to one.
     """
-    if not temperature > 0 or not np.isfinite(temperature):
-        raise ValueError(f"temperature must be a positive finite number, got {temperature}")
-    logits = (1.0 - np.asarray(frequencies, dtype=np.float64)) / temperature
-    logits = logits - logits.max()
-    weights = np.exp(logits)
+    logits = _class_logits(frequencies, temperature)
+    weights = np.exp(logits - logits.max())
     return weights / weights.sum()
+
+
+def rcs_log_weights(class_pixel_counts: np.ndarray, *, temperature: float = 0.01,
+                    pixels_per_image: int | None = None) -> np.ndarray:
+    """Log of each image's chance to come out of one draw of rare class sampling, up to a constant.
+
+    One draw takes a class c ~ P(c) (see `class_sampling_probabilities`), then an image n among
+    all images that contain c, with probability counts[n, c] / sum_m counts[m, c]; image n comes
+    out with probability q_n = sum_c P(c) counts[n, c] / sum_m counts[m, c]. Classes without any
+    pixel contribute nothing (they have no image to offer).
+
+    Returns:
+      float64 [N], log q_n + const; -inf for an image without a labelled pixel.
+    """
+    counts = _check_counts(class_pixel_counts)
+    logits = _class_logits(class_frequencies(counts, pixels_per_image=pixels_per_image), temperature)
+    column = counts.sum(axis=0)
+    with np.errstate(divide="ignore"):
+        terms = np.where(counts > 0, np.log(counts) - np.log(np.maximum(column, 1)) + logits, -np.inf)
+    top = terms.max(axis=1, initial=-np.inf)
+    finite = np.isfinite(top)
+    out = np.full(counts.shape[0], -np.inf)
+    out[finite] = top[finite] + np.log(np.exp(terms[finite] - top[finite, None]).sum(axis=1))
+    return out
 
 
 def rare_class_sample(
@@ -106,12 +133,16 @@ def rare_class_sample(
 ) -> np.ndarray:
     """Chooses the images of the source buffer by the paper's refined rare class sampling.
 
-    Repeats until `capacity` distinct images are chosen: draw a class c ~ P(c) (see
-    `class_sampling_probabilities`), then among the not yet chosen images that contain c draw one
-    with probability proportional to its pixel count of c. A class without remaining candidates is
-    redrawn; we draw directly from P restricted to the classes that still have candidates, which is
-    the same distribution as rejection-and-redraw but always terminates. Once no remaining image has
-    a labelled pixel at all, the rest is filled uniformly at random from the remaining images.
+    The rule: repeat one draw (a class c ~ P(c), then an image among *all* images that contain c,
+    with probability proportional to its pixel count of c) and keep the image unless it was chosen
+    already, until `capacity` distinct images are chosen. Rejecting repeats makes this sampling
+    without replacement with the fixed per-draw weights q_n of `rcs_log_weights`; we draw it in
+    one go by the Gumbel-top-k trick (the `capacity` largest log q_n + Gumbel noise, in order),
+    which has the same distribution and always terminates.
+
+    The repeat-and-reject loop can only ever reach images with a labelled pixel, so it never ends
+    when `capacity` exceeds their number R. Our rule there: all R of them, then the rest drawn
+    uniformly from the images without a labelled pixel; with capacity >= N, every image.
 
     Args:
       class_pixel_counts: int [N, C], pixels of class c in image n.
@@ -127,32 +158,16 @@ def rare_class_sample(
     num_images = counts.shape[0]
     if capacity < 0:
         raise ValueError(f"capacity must be >= 0, got {capacity}")
+    log_weights = rcs_log_weights(counts, temperature=temperature, pixels_per_image=pixels_per_image)
     if capacity >= num_images:
         return np.arange(num_images, dtype=np.int64)
-    frequencies = class_frequencies(counts, pixels_per_image=pixels_per_image)
-    class_sampling_probabilities(frequencies, temperature)  # validates the temperature
-    logits = (1.0 - frequencies) / temperature
-    remaining = counts.astype(np.float64)  # rows of chosen images are zeroed
-    chosen = np.zeros(num_images, dtype=bool)
-    picks: list[int] = []
-    while len(picks) < capacity:
-        available = remaining.sum(axis=0) > 0
-        if not available.any():
-            rest = np.flatnonzero(~chosen)
-            fill = rng.choice(rest, size=capacity - len(picks), replace=False)
-            picks.extend(int(i) for i in fill)
-            break
-        # P restricted to the classes with candidates, renormalised in the log domain so that a
-        # tiny T cannot underflow every remaining class to probability zero.
-        masked = np.where(available, logits, -np.inf)
-        class_probs = np.exp(masked - masked.max())
-        c = int(rng.choice(counts.shape[1], p=class_probs / class_probs.sum()))
-        column = remaining[:, c]
-        image = int(rng.choice(num_images, p=column / column.sum()))
-        picks.append(image)
-        chosen[image] = True
-        remaining[image] = 0.0
-    return np.asarray(picks, dtype=np.int64)
+    reachable = np.flatnonzero(np.isfinite(log_weights))
+    keys = log_weights[reachable] + rng.gumbel(size=reachable.size)
+    picks = reachable[np.argsort(-keys, kind="stable")[:capacity]]
+    if picks.size < capacity:
+        rest = np.flatnonzero(~np.isfinite(log_weights))
+        picks = np.concatenate([picks, rng.choice(rest, size=capacity - picks.size, replace=False)])
+    return picks.astype(np.int64)
 
 
 def random_sample(num_images: int, capacity: int, rng: np.random.Generator) -> np.ndarray:

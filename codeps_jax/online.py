@@ -271,6 +271,7 @@ def build_source_buffer(config: Config, source: Any, hw: tuple[int, int]) -> Sou
         picks = rare_class_sample(counts, capacity, temperature=rb.temperature, rng=rng)
     else:
         picks = random_sample(len(source), capacity, rng)
+    picks = np.sort(picks)  # slots in dataset order, as the release stores its source buffer
     buffer = SourceBuffer(spec, len(picks), seed=config.seed + 1)
     for i in tqdm(picks, desc="source buffer", leave=False, dynamic_ncols=True):
         try:

@@ -7,6 +7,7 @@ import pickle
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
+from scipy.stats import chi2_contingency
 
 from codeps_jax import buffers
 from codeps_jax.buffers import SourceBuffer, TargetBuffer
@@ -134,17 +135,84 @@ def test_rcs_pixel_count_weighting_within_a_class():
 
 def test_rcs_high_temperature_approaches_class_uniform():
     counts = one_class_per_image(num_common=90, num_rare=10)
-    rare_fraction = {}
-    for temperature in (0.01, 1e6):
-        fractions = [np.mean(buffers.rare_class_sample(counts, 10, temperature=temperature,
-                                                       rng=np.random.default_rng(s)) >= 90)
-                     for s in range(300)]
-        rare_fraction[temperature] = np.mean(fractions)
+    rare_fraction = np.mean([np.mean(buffers.rare_class_sample(counts, 10, temperature=0.01,
+                                                               rng=np.random.default_rng(s)) >= 90)
+                             for s in range(300)])
+    # At T -> inf each draw takes either class with probability 1/2: so does the first image.
+    first_rare = np.mean([buffers.rare_class_sample(counts, 10, temperature=1e6,
+                                                    rng=np.random.default_rng(s))[0] >= 90
+                          for s in range(2000)])
     random_fraction = np.mean([np.mean(buffers.random_sample(100, 10, np.random.default_rng(s)) >= 90)
                                for s in range(300)])
-    assert rare_fraction[0.01] == 1.0               # the rare class wins every draw
-    assert abs(rare_fraction[1e6] - 0.5) < 0.05     # classes drawn uniformly
-    assert abs(random_fraction - 0.1) < 0.03        # images drawn uniformly
+    assert rare_fraction == 1.0                   # the rare class wins every draw
+    assert abs(first_rare - 0.5) < 0.04           # classes drawn uniformly
+    assert abs(random_fraction - 0.1) < 0.03      # images drawn uniformly
+
+
+def release_rcs(counts: np.ndarray, capacity: int, temperature: float, rng: np.random.Generator) -> tuple:
+    """Brute force of the release's rule: draw a class from softmax((1 - f) / T), f the class's
+    share of all labelled pixels, then an image among all images holding it, weighted by its
+    pixels of that class; an image chosen before is dropped and both draws are repeated."""
+    per_class = counts.sum(axis=0)
+    frequency = per_class / per_class.sum()
+    class_cdf = np.cumsum(np.exp((1.0 - frequency) / temperature))
+    image_cdfs = np.cumsum(counts, axis=0)            # column c: cumulative pixels of class c
+    chosen: list[int] = []
+    while len(chosen) < capacity:
+        c = int(np.searchsorted(class_cdf, rng.random() * class_cdf[-1], side="right"))
+        if per_class[c] == 0:  # a class without images offers nothing: draw again
+            continue
+        image = int(np.searchsorted(image_cdfs[:, c], rng.random() * image_cdfs[-1, c], side="right"))
+        if image not in chosen:
+            chosen.append(image)
+    return tuple(chosen)
+
+
+def ordered_pick_table(draw, runs: int) -> dict:
+    table: dict = {}
+    for run in range(runs):
+        key = draw(run)
+        table[key] = table.get(key, 0) + 1
+    return table
+
+
+@pytest.mark.parametrize("temperature, counts", [
+    # an uneven table at a moderate T: classes and images weigh very differently
+    (0.5, [[50, 30, 0], [40, 0, 5], [60, 10, 0], [20, 20, 20], [70, 0, 0]]),
+    # the paper's T = 0.01 on classes of similar frequency (so that the brute force stays fast)
+    (0.01, [[30, 0, 10, 9], [0, 25, 20, 0], [10, 10, 0, 30], [20, 0, 0, 15], [5, 30, 35, 0]]),
+])
+def test_rcs_follows_the_release_distribution(temperature, counts):
+    counts = np.asarray(counts, np.int64)
+    runs, capacity = 12000, 3
+    brute_rng = np.random.default_rng(2024)
+    ref = ordered_pick_table(lambda _: release_rcs(counts, capacity, temperature, brute_rng), runs)
+    ours = ordered_pick_table(lambda run: tuple(buffers.rare_class_sample(
+        counts, capacity, temperature=temperature, rng=np.random.default_rng(run)).tolist()), runs)
+    keys = sorted(set(ref) | set(ours))
+    table = np.array([[ref.get(k, 0) for k in keys], [ours.get(k, 0) for k in keys]])
+    # Two-sample chi-square over the ordered picks (up to 60 outcomes); deterministic seeds. The
+    # former rule (draws among the images not chosen yet) gives p < 1e-90 on both tables.
+    _, p_value, _, _ = chi2_contingency(table)
+    total_variation = 0.5 * np.abs(table[0] - table[1]).sum() / runs
+    assert p_value > 1e-3, (p_value, total_variation)
+
+
+def test_rcs_exact_properties():
+    counts = np.array([[50, 30, 0, 0], [40, 0, 5, 0], [0, 0, 0, 0], [20, 20, 20, 0], [70, 0, 0, 0],
+                       [0, 0, 0, 0]])
+    first = buffers.rare_class_sample(counts, 3, rng=np.random.default_rng(7))
+    np.testing.assert_array_equal(first, buffers.rare_class_sample(counts, 3, rng=np.random.default_rng(7)))
+    assert len(first) == 3 and len(set(first.tolist())) == 3
+    # A class without pixels changes nothing: the same picks as without its column.
+    np.testing.assert_array_equal(first, buffers.rare_class_sample(counts[:, :3], 3, rng=np.random.default_rng(7)))
+    # The rejection loop reaches only the 4 images with a labelled pixel; beyond that our rule
+    # takes all of them, then fills up uniformly with the unlabelled ones; capacity >= N: all.
+    for seed in range(20):
+        picks = buffers.rare_class_sample(counts, 5, rng=np.random.default_rng(seed))
+        assert sorted(picks[:4].tolist()) == [0, 1, 3, 4] and picks[4] in (2, 5)
+    np.testing.assert_array_equal(buffers.rare_class_sample(counts, 9, rng=np.random.default_rng(0)),
+                                  np.arange(6))
 
 
 def test_random_sample_distinct():
