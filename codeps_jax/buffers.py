@@ -622,16 +622,18 @@ class TargetBuffer(ReplayBuffer):
         return True
 
     def sample(self, n: int) -> np.ndarray:
-        """`min(n, len(self))` distinct slots, uniformly at random; the caller pads the batch with
-        zero-weight slots for the missing ones (an empty buffer gives an empty array).
+        """`n` slots drawn uniformly at random: distinct while the buffer holds at least `n` items,
+        with replacement once it holds fewer (one item fills every slot); an empty buffer gives an
+        empty array and the caller fills the batch with zero-weight slots.
 
         Returns:
-          int64 [min(n, len)] slot indices for `get`.
+          int64 [n] slot indices for `get`; an empty array when the buffer is empty.
         """
         if n < 0:
             raise ValueError(f"n must be >= 0, got {n}")
-        k = min(n, self._size)
-        return self._rng.choice(self._size, size=k, replace=False).astype(np.int64)
+        if not self._size:
+            return np.zeros(0, np.int64)
+        return self._rng.choice(self._size, size=n, replace=n > self._size).astype(np.int64)
 
     def state_dict(self) -> dict[str, Any]:
         state = super().state_dict()

@@ -301,7 +301,13 @@ def make_target_buffer(config: Config, hw: tuple[int, int], feature_dim: int) ->
 
 def assemble_batch(sample: Sample, target_buffer: TargetBuffer, source_buffer: SourceBuffer,
                    config: Config) -> dict:
-    """One fixed-shape numpy batch; empty target slots are copies of the online frame, weight 0."""
+    """One fixed-shape numpy batch.
+
+    The target replay slots are drawn as `TargetBuffer.sample` draws them: distinct items, or with
+    replacement while the buffer holds fewer items than slots (one item fills both slots, each
+    jittered on its own in the step). Only an empty buffer leaves slots empty: copies of the online
+    frame with target_valid 0.
+    """
     nt, ns = config.adapt.batch.target_replay, config.adapt.batch.source_replay
     k = _k_array(sample)
     batch = {"online": sample.frames, "online_k": k}

@@ -1,13 +1,14 @@
 """Tests of codeps_jax.buffers: rare class sampling, the source cycle sampler, the diversity target buffer."""
 
 import copy
+import itertools
 import math
 import pickle
 
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
-from scipy.stats import chi2_contingency
+from scipy.stats import chi2_contingency, chisquare
 
 from codeps_jax import buffers
 from codeps_jax.buffers import SourceBuffer, TargetBuffer
@@ -398,7 +399,7 @@ def test_capacity_never_exceeded(seed, capacity, length, strategy, threshold):
         assert len(buf) <= capacity and len(ids) == len(set(ids))
         assert stored == (step in ids)
         drawn = buf.sample(capacity + 2)
-        assert len(drawn) == len(buf) and len(set(drawn.tolist())) == len(drawn)
+        assert len(drawn) == (capacity + 2 if len(buf) else 0) and set(drawn.tolist()) <= set(range(len(buf)))
 
 
 def test_random_strategy_is_a_uniform_reservoir():
@@ -412,15 +413,43 @@ def test_random_strategy_is_a_uniform_reservoir():
     np.testing.assert_allclose(hits / 2000, 0.25, atol=0.04)
 
 
-def test_target_sample_returns_at_most_len():
-    buf = TargetBuffer(ID_SPEC, 4, 3, seed=0)
-    assert buf.sample(2).shape == (0,)
-    for i, f in enumerate(np.eye(3)):
+def release_target_draw_probabilities(size: int, n: int) -> dict:
+    """Brute force of the release's draw of `n` replay items from `size` stored ones: uniform,
+    without replacement when n <= size, with replacement otherwise; the probability of every
+    ordered tuple of slots."""
+    outcomes = list(itertools.product(range(size), repeat=n))
+    if n <= size:
+        outcomes = [o for o in outcomes if len(set(o)) == n]
+    return {o: 1.0 / len(outcomes) for o in outcomes}
+
+
+@pytest.mark.parametrize("size, n", [(1, 2), (2, 2), (3, 2), (2, 3), (4, 3)])
+def test_target_sample_follows_the_release_rule(size, n):
+    buf = TargetBuffer(ID_SPEC, 4, 4, seed=size * 10 + n)
+    for i, f in enumerate(np.eye(4)[:size]):
         buf.maybe_add(id_item(i), f)
-    draws = [buf.sample(2) for _ in range(300)]
-    assert all(len(d) == 2 and d[0] != d[1] for d in draws)
-    np.testing.assert_allclose(np.bincount(np.concatenate(draws), minlength=3) / 600, 1 / 3, atol=0.05)
-    assert sorted(buf.sample(10).tolist()) == [0, 1, 2]
+    runs = 6000
+    counts: dict = {}
+    for _ in range(runs):
+        key = tuple(buf.sample(n).tolist())
+        counts[key] = counts.get(key, 0) + 1
+    expected = release_target_draw_probabilities(size, n)
+    assert set(counts) <= set(expected)  # never a tuple the release cannot draw
+    keys = sorted(expected)
+    if len(keys) == 1:  # one stored item: it fills every slot
+        assert counts == {keys[0]: runs}
+        return
+    _, p_value = chisquare([counts.get(k, 0) for k in keys], [runs * expected[k] for k in keys])
+    assert p_value > 1e-3, p_value
+
+
+def test_target_sample_of_an_empty_buffer_is_empty():
+    buf = TargetBuffer(ID_SPEC, 4, 3, seed=0)
+    assert buf.sample(2).shape == (0,) and buf.sample(0).shape == (0,)
+    buf.maybe_add(id_item(5), np.ones(3))
+    assert buf.sample(2).tolist() == [0, 0] and buf.sample(0).shape == (0,)
+    with pytest.raises(ValueError):
+        buf.sample(-1)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -40,12 +40,37 @@ def test_batch_has_fixed_shapes_and_zero_weight_slots_while_the_buffer_fills():
         assert shapes is None or got == shapes  # the same shapes at every frame: no recompile
         shapes = got
         valid = batch["target_valid"]
-        assert valid.tolist() == [1.0] * min(i, 2) + [0.0] * (2 - min(i, 2))
+        assert valid.tolist() == ([1.0, 1.0] if i else [0.0, 0.0])  # one item fills both slots
         for slot in np.flatnonzero(valid == 0):  # empty slots are copies of the online frame
             np.testing.assert_array_equal(batch["target"][slot], sample.frames)
         target.maybe_add({"frames": sample.frames, "intrinsics": np.asarray(sample.intrinsics, np.float32)},
                          rng.normal(size=8))
     assert batch["source"].shape == (2, 3, 32, 64, 3) and batch["source_weights"].dtype == np.float32
+
+
+def test_one_stored_target_frame_fills_both_replay_slots():
+    rng = np.random.default_rng(3)
+    config = from_dict({})
+    target = make_target_buffer(config, (32, 96), feature_dim=4)
+    source = _source(rng)
+    empty = assemble_batch(_sample(rng), target, source, config)
+    assert empty["target_valid"].tolist() == [0.0, 0.0]
+    stored = _sample(rng, k=(41.0, 42.0, 47.0, 15.0))
+    target.maybe_add({"frames": stored.frames, "intrinsics": np.asarray(stored.intrinsics, np.float32)},
+                     np.ones(4))
+    for _ in range(3):
+        batch = assemble_batch(_sample(rng), target, source, config)
+        assert batch["target_valid"].tolist() == [1.0, 1.0]
+        for slot in range(2):
+            np.testing.assert_array_equal(batch["target"][slot], stored.frames)
+            np.testing.assert_array_equal(batch["target_k"][slot], [41, 42, 47, 15])
+    second = _sample(rng)
+    target.maybe_add({"frames": second.frames, "intrinsics": np.asarray(second.intrinsics, np.float32)},
+                     np.array([1.0, -1.0, 0.0, 0.0]))
+    for _ in range(5):  # two stored frames: two distinct ones, without replacement
+        batch = assemble_batch(_sample(rng), target, source, config)
+        assert batch["target_valid"].tolist() == [1.0, 1.0]
+        assert not np.array_equal(batch["target"][0], batch["target"][1])
 
 
 def test_replay_frames_of_another_size_are_fitted_to_the_online_frame():
