@@ -308,6 +308,7 @@ def build_source_buffer(config: Config, source: Any, hw: tuple[int, int]) -> Sou
         picks = rare_class_sample(counts, capacity, temperature=rb.temperature, rng=rng)
     else:
         picks = random_sample(len(source), capacity, rng)
+    picks = np.sort(picks)  # slots in dataset order, as the release stores its source buffer
     buffer = SourceBuffer(spec, len(picks), seed=config.seed + 1)
     for i in tqdm(picks, desc="source buffer", leave=False, dynamic_ncols=True):
         try:
@@ -337,7 +338,13 @@ def make_target_buffer(config: Config, hw: tuple[int, int], feature_dim: int) ->
 
 def assemble_batch(sample: Sample, target_buffer: TargetBuffer, source_buffer: SourceBuffer,
                    config: Config) -> dict:
-    """One fixed-shape numpy batch; empty target slots are copies of the online frame, weight 0."""
+    """One fixed-shape numpy batch.
+
+    The target replay slots are drawn as `TargetBuffer.sample` draws them: distinct items, or with
+    replacement while the buffer holds fewer items than slots (one item fills both slots, each
+    jittered on its own in the step). Only an empty buffer leaves slots empty: copies of the online
+    frame with target_valid 0.
+    """
     nt, ns = config.adapt.batch.target_replay, config.adapt.batch.source_replay
     k = _k_array(sample)
     batch = {"online": sample.frames, "online_k": k}
