@@ -71,6 +71,9 @@ class AdaptSettings:
     motion_gate: bool = True
     motion_factor: float = 10.0
     histogram_matching: bool = True  # source replay styled like the online frame (the paper)
+    # False (the release): each source frame matched to the online frame on its own; True: the
+    # three frames of a triplet matched as one stacked image (one mapping shared by the frames).
+    match_triplets_jointly: bool = False
     jitter: JitterSettings = JitterSettings()
     loss: LossSettings = LossSettings()
     post: PostProcessSettings = PostProcessSettings()
@@ -119,16 +122,19 @@ def _jitter(key: jax.Array, triplets: jax.Array, s: JitterSettings) -> jax.Array
                                   saturation=s.saturation, hue=s.hue)
 
 
-def match_triplets(triplets: jax.Array, references: jax.Array) -> jax.Array:
+def match_triplets(triplets: jax.Array, references: jax.Array, jointly: bool = False) -> jax.Array:
     """Histogram-matches each uint8 triplet [B, 3, H, W, 3] to a reference image [B, Hr, Wr, 3].
 
-    The three frames of a triplet are matched as one image (stacked along the height), so that
-    they all receive the same intensity mapping and stay photometrically consistent.
+    Each frame is matched to the reference on its own (the release: skimage's match_histograms
+    per frame). With `jointly` the three frames are matched as one image (stacked along the
+    height), so that they all receive the same intensity mapping.
     """
     b, f, h, w, c = triplets.shape
-    stacked = triplets.reshape(b, f * h, w, c)
-    matched = jax.vmap(image_ops.match_histograms)(stacked, references)
-    return matched.reshape(b, f, h, w, c)
+    if jointly:
+        stacked = triplets.reshape(b, f * h, w, c)
+        return image_ops.match_histograms(stacked, references).reshape(b, f, h, w, c)
+    return image_ops.match_histograms(
+        triplets, jnp.broadcast_to(references[:, None], (b, f) + references.shape[1:]))
 
 
 def photometric_and_smoothness(frames: jax.Array, depth: jax.Array, disp: jax.Array,
@@ -237,7 +243,7 @@ def pseudo_labels(logits: jax.Array, confidence_threshold: float = 0.0) -> jax.A
 
 
 def _mixed_images(key, *, source_t, source_sem, source_k, mix_targets, mix_target_labels,
-                  target_k, settings: AdaptSettings):
+                  target_k, settings: AdaptSettings, mix_references=None):
     """Cross-domain mixing (paper Sec. III-C): returns (images float [M, Hs, Ws, 3], labels [M, Hs, Ws]).
 
     Args:
@@ -246,12 +252,15 @@ def _mixed_images(key, *, source_t, source_sem, source_k, mix_targets, mix_targe
       mix_targets: float [M, Ht, Wt, 3] the target image of each mix (as fed to the network).
       mix_target_labels: int [M, Ht, Wt] the EMA model's pseudo-labels of those images.
       target_k: float [M, 4].
+      mix_references: uint8 [M, Hr, Wr, 3] the image each source image is histogram-matched to:
+        the un-jittered target image (the release); None: the mix targets themselves.
     """
     m, hs, ws, _ = source_t.shape
     k_jit, k_mask = jax.random.split(key)
     # 1. style transfer: each source image histogram-matched to its own target image.
     if settings.mix_histogram_matching:
-        styled = jax.vmap(image_ops.match_histograms)(source_t, to_uint8(mix_targets))
+        references = to_uint8(mix_targets) if mix_references is None else mix_references
+        styled = image_ops.match_histograms(source_t, references)
     else:
         styled = source_t
     styled = _jitter(k_jit, to_float(styled)[:, None], settings.jitter)[:, 0]
@@ -306,10 +315,10 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
     nt = target.shape[0]
     ns = batch["source"].shape[0]
     target_valid = batch["target_valid"].astype(jnp.float32)
-    if ns and s.histogram_matching:
+    if ns and s.histogram_matching:  # styled like the (un-jittered) online frame t
         source_hm = match_triplets(batch["source"], jnp.broadcast_to(
-            batch["online"][1], (ns,) + batch["online"].shape[1:]))
-        source = to_float(source_hm)                            # photometric targets
+            batch["online"][1], (ns,) + batch["online"].shape[1:]), s.match_triplets_jointly)
+        source = to_float(source_hm)
     elif ns:
         source = to_float(batch["source"])
     else:  # "online image only" / "target replay" baselines: no source replay at all
@@ -345,11 +354,14 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
         use_replay = (idx == 1) & (target_valid[0] > 0 if nt else False)
         idx = jnp.where(use_replay, idx, 0)
         mix_targets = group_t[idx, 1]
+        # the source image is styled like the un-jittered target image (the release)
+        plain_t = jnp.concatenate([batch["online"][None, 1], batch["target"][:, 1]], axis=0)
         mix_labels = pseudo[idx]
         mixed, mixed_labels = _mixed_images(
             k_mix, source_t=batch["source"][:m, 1], source_sem=batch["source_semantic"][:m],
             source_k=batch["source_k"][:m], mix_targets=mix_targets,
-            mix_target_labels=mix_labels, target_k=k_t[idx], settings=s)
+            mix_target_labels=mix_labels, target_k=k_t[idx], settings=s,
+            mix_references=plain_t[idx])
         group_sem = jnp.concatenate([group_s[:, 1], mixed], axis=0)
     else:
         group_sem = group_s[:, 1]

@@ -204,8 +204,9 @@ def test_pseudo_labels_void_exactly_the_unconfident_pixels():
 @pytest.mark.parametrize("histogram_matching", [True, False])
 def test_mixed_images_paste_target_cells_onto_the_styled_source(histogram_matching):
     """Cut-mix (paper Fig. 3): 2 of 2x4 cells of the target seen through the source camera, with
-    the teacher's labels, on the source image (histogram-matched to the target, skimage) with its
-    own labels. Jitter off; the target camera sees the source's view shifted by 8 whole pixels."""
+    the teacher's labels, on the source image (histogram-matched, skimage, to the reference: the
+    un-jittered target, here a darker image than the pasted one) with its own labels. Jitter off;
+    the target camera sees the source's view shifted by 8 whole pixels."""
     from skimage.exposure import match_histograms
 
     rng = np.random.default_rng(5)
@@ -213,6 +214,7 @@ def test_mixed_images_paste_target_cells_onto_the_styled_source(histogram_matchi
     source = rng.integers(0, 128, (m, hs, ws, 3), dtype=np.uint8)
     source_sem = rng.integers(0, 7, (m, hs, ws)).astype(np.uint8)        # classes 0-6
     target = rng.integers(128, 256, (m, hs, wt, 3), dtype=np.uint8)
+    reference = (target // 2 + rng.integers(0, 40, target.shape)).astype(np.uint8)
     pseudo = rng.integers(7, 14, (m, hs, wt)).astype(np.int32)             # classes 7-13
     k_s = np.tile([20.0, 20.0, 15.5, 7.5], (m, 1)).astype(np.float32)
     k_t = np.tile([20.0, 20.0, 23.5, 7.5], (m, 1)).astype(np.float32)
@@ -220,10 +222,11 @@ def test_mixed_images_paste_target_cells_onto_the_styled_source(histogram_matchi
     settings = steps.AdaptSettings(jitter=no_jitter, mix_histogram_matching=histogram_matching)
     images, labels = jax.jit(functools.partial(steps._mixed_images, settings=settings))(
         jax.random.PRNGKey(2), source_t=source, source_sem=source_sem, source_k=k_s,
-        mix_targets=jnp.asarray(target, jnp.float32) / 255, mix_target_labels=pseudo, target_k=k_t)
+        mix_targets=jnp.asarray(target, jnp.float32) / 255, mix_target_labels=pseudo, target_k=k_t,
+        mix_references=reference)
     images, labels = np.asarray(images), np.asarray(labels)
     for i in range(m):
-        styled = (match_histograms(source[i], target[i], channel_axis=-1) if histogram_matching
+        styled = (match_histograms(source[i], reference[i], channel_axis=-1) if histogram_matching
                   else source[i]).astype(np.float32) / 255
         seen = target[i, :, 8:8 + ws].astype(np.float32) / 255
         pasted = labels[i] >= 7
@@ -233,6 +236,27 @@ def test_mixed_images_paste_target_cells_onto_the_styled_source(histogram_matchi
         np.testing.assert_array_equal(labels[i][~pasted], source_sem[i][~pasted])
         np.testing.assert_allclose(images[i][pasted], seen[pasted], atol=1e-5)
         np.testing.assert_allclose(images[i][~pasted], styled[~pasted], atol=1.01 / 255)
+
+
+def test_source_replay_frames_are_matched_one_by_one_to_the_online_frame():
+    """Each frame of a source triplet is histogram-matched to the online frame t on its own (the
+    release, skimage per frame); `jointly` matches the stacked triplet with one mapping."""
+    from skimage.exposure import match_histograms
+
+    rng = np.random.default_rng(12)
+    # the scene brightens along the triplet, so per-frame and joint matching differ
+    triplets = np.stack([rng.integers(0, 90 + 80 * f, (2, 16, 24, 3)) for f in range(3)],
+                        axis=1).astype(np.uint8)
+    refs = rng.integers(60, 256, (2, 20, 28, 3)).astype(np.uint8)
+    got = np.asarray(steps.match_triplets(triplets, refs)).astype(int)
+    joint = np.asarray(steps.match_triplets(triplets, refs, True)).astype(int)
+    for i in range(2):
+        stacked = match_histograms(triplets[i].reshape(48, 24, 3), refs[i], channel_axis=-1)
+        assert np.abs(joint[i] - stacked.reshape(3, 16, 24, 3).astype(int)).max() <= 1
+        for f in range(3):
+            diff = np.abs(got[i, f] - match_histograms(triplets[i, f], refs[i], channel_axis=-1))
+            assert diff.max() <= 1 and np.mean(diff == 0) > 0.99
+    assert np.abs(joint - got).mean() > 10
 
 
 _PARALLEL = textwrap.dedent("""
