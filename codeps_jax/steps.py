@@ -383,19 +383,30 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
             feats_s = _encode(net, p, stats, group_sem, True)[0] if ns else None
         else:
             feats_t, feats_s = feats_t0, feats_s0
+        # The pose network runs on each group in its own pass, in the release's order: source
+        # replay, the online triplet alone, target replay. In training mode each pass normalises
+        # with its own batch statistics and updates the running ones in turn; while the target
+        # buffer is empty (filler slots only) the release has no target-replay pass, so that
+        # update is dropped.
         train_pose = "pose_encoder" in trainable
-        poses_t, st = _poses(net, p, stats, group_t, train_pose)
+        if ns:
+            poses_s, st = _poses(net, p, stats, group_s, train_pose)
+            if train_pose:
+                stats.update(st)
+        poses_t, st = _poses(net, p, stats, group_t[:1], train_pose)
         if train_pose:
             stats.update(st)
+        if nt:
+            poses_r, st = _poses(net, p, stats, group_t[1:], train_pose)
+            if train_pose:
+                stats.update(select_tree(jnp.any(target_valid > 0), st, _pose_vars(stats)))
+            poses_t = jnp.concatenate([poses_t, poses_r], axis=0)
         disp_t, depth_t = net.depth(p["depth_head"], feats_t)
         kn_t, kn_s = jax.random.split(k_noise)
         pe_t, sm_t = photometric_and_smoothness(frames_t, depth_t, disp_t, k_t, poses_t, kn_t,
                                                 s.loss)
         pe_s = sm_s = jnp.zeros((0,))
         if ns:
-            poses_s, st = _poses(net, p, stats, group_s, train_pose)
-            if train_pose:
-                stats.update(st)
             feats_src = jax.tree.map(lambda f: f[:ns], feats_s)
             disp_s, depth_s = net.depth(p["depth_head"], feats_src)
             pe_s, sm_s = photometric_and_smoothness(source, depth_s, disp_s, batch["source_k"],

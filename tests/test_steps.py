@@ -238,6 +238,85 @@ def test_mixed_images_paste_target_cells_onto_the_styled_source(histogram_matchi
         np.testing.assert_allclose(images[i][~pasted], styled[~pasted], atol=1.01 / 255)
 
 
+POSE = ("pose_encoder", "pose_head")
+
+
+def _float(images):
+    return jnp.asarray(images, jnp.float32) / 255
+
+
+def _network_inputs(state, batch, settings=SETTINGS):
+    """The step's network inputs, rebuilt with its keys: (online [1, 3, ...] as is, target replay
+    and source replay colour-jittered; the source first matched frame by frame to online frame t)."""
+    _, k_jit_t, k_jit_s, _, _ = jax.random.split(jax.random.fold_in(state.key, state.step), 5)
+    refs = np.broadcast_to(batch["online"][1], (len(batch["source"]),) + batch["online"].shape[1:])
+    source = _float(jax.jit(steps.match_triplets)(batch["source"], refs))
+    return (_float(batch["online"])[None], steps._jitter(k_jit_t, _float(batch["target"]), settings.jitter),
+            steps._jitter(k_jit_s, source, settings.jitter))
+
+
+def _pose_bn1_moments(kernel, triplets):
+    """float64 (mean, biased variance) [64] of the pose encoder's first convolution over a batch
+    of triplets, for the pairs (t-1, t) then (t, t+1): what its first BatchNorm normalises with."""
+    mean = np.tile([0.485, 0.456, 0.406], 2)
+    std = np.tile([0.229, 0.224, 0.225], 2)
+    out = []
+    for a, b in ((0, 1), (1, 2)):
+        pair = (jnp.concatenate([triplets[:, a], triplets[:, b]], -1) - mean) / std
+        y = np.asarray(jax.lax.conv_general_dilated(
+            pair.astype(jnp.float32), kernel, (2, 2), ((3, 3), (3, 3)),
+            dimension_numbers=("NHWC", "HWIO", "NHWC")), np.float64)
+        out.append((y.mean((0, 1, 2)), y.var((0, 1, 2))))
+    return out
+
+
+def test_pose_network_runs_each_group_in_its_own_pass(setup):
+    """Online triplet, target replay and source replay go through the train-mode pose network in
+    separate passes (the release): the online pose is that of the online triplet alone, whatever
+    the target slots hold, and the running statistics take each pass's batch moments in turn
+    (momentum 0.1, torch's convention): source, online, target replay; none from an empty buffer."""
+    net, _, step, fresh = setup
+    rng = np.random.default_rng(8)
+    batch = make_batch(rng, valid=(1.0, 1.0))
+    state = fresh()
+    online, replay, source = _network_inputs(state, batch)
+    new_state, out = step(state, batch)
+    pv, sv = ({k: tree[k] for k in POSE} for tree in (state.params, state.batch_stats))
+
+    def online_motion(triplets):  # the online sample is triplets[0]
+        (to_prev, to_next), _ = net.poses(pv, sv, triplets[:, 0], triplets[:, 1], triplets[:, 2],
+                                          train=True)
+        return np.mean([np.linalg.norm(np.asarray(x)[0, :3, 3]) for x in (to_prev, to_next)])
+
+    alone = online_motion(online)
+    np.testing.assert_allclose(float(out["motion"]), alone, rtol=1e-4)  # eager vs jit rounding
+    pooled = online_motion(jnp.concatenate([online, replay]))  # one pass with the target slots
+    assert abs(pooled - alone) > 1e-2 * alone
+    _, other = step(fresh(), dict(batch, target=255 - batch["target"]))
+    np.testing.assert_allclose(float(other["motion"]), float(out["motion"]), rtol=1e-6)
+    assert len(TRACES) == 1
+
+    kernel = state.params["pose_encoder"]["conv1"]["kernel"]
+
+    def running(groups):
+        mean, var = np.zeros(64), np.ones(64)
+        for group in groups:
+            for m, v in _pose_bn1_moments(kernel, group):
+                mean, var = 0.9 * mean + 0.1 * m, 0.9 * var + 0.1 * v
+        return mean, var
+
+    def check(stats, groups):
+        mean, var = running(groups)
+        np.testing.assert_allclose(np.asarray(stats["bn1"]["mean"]), mean, rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(stats["bn1"]["var"]), var, rtol=1e-4, atol=1e-6)
+
+    check(new_state.batch_stats["pose_encoder"], (source, online, replay))
+    empty = make_batch(rng, valid=(0.0, 0.0))  # filler slots only: no target-replay pass
+    online, _, source = _network_inputs(fresh(), empty)
+    state, _ = step(fresh(), empty)
+    check(state.batch_stats["pose_encoder"], (source, online))
+
+
 def test_source_replay_frames_are_matched_one_by_one_to_the_online_frame():
     """Each frame of a source triplet is histogram-matched to the online frame t on its own (the
     release, skimage per frame); `jointly` matches the stacked triplet with one mapping."""
