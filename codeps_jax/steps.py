@@ -143,7 +143,9 @@ def photometric_and_smoothness(frames: jax.Array, depth: jax.Array, disp: jax.Ar
     """Per-sample photometric and smoothness losses of triplets.
 
     Args:
-      frames: float [B, 3, H, W, 3] in [0, 1], order (t-1, t, t+1) — the un-jittered images.
+      frames: float [B, 3, H, W, 3] in [0, 1], order (t-1, t, t+1): the images the losses
+        compare (the colour-jittered network inputs or the plain frames, as the caller chooses;
+        `LossSettings.jittered_targets`).
       depth, disp: float [B, H, W, 1] predicted for frame t.
       k: float [B, 4] intrinsics; poses: float [B, 2, 4, 4] (t->t-1, t->t+1).
     Returns:
@@ -324,10 +326,15 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
     else:  # "online image only" / "target replay" baselines: no source replay at all
         source = jnp.zeros((0,) + batch["source"].shape[1:], jnp.float32)
 
-    # Network inputs: online as is, replay colour-jittered.
+    # Network inputs: online as is, replay colour-jittered (one draw per triplet).
     group_t = jnp.concatenate([online, _jitter(k_jit_t, target, s.jitter)], axis=0)
     group_s = _jitter(k_jit_s, source, s.jitter) if ns else source
-    frames_t = jnp.concatenate([online, target], axis=0)      # un-jittered, for the losses
+    # What the photometric and smoothness losses compare: the network inputs (the release) or
+    # the un-jittered frames.
+    if s.loss.jittered_targets:
+        frames_t, frames_s = group_t, group_s
+    else:
+        frames_t, frames_s = jnp.concatenate([online, target], axis=0), source
     k_t = jnp.concatenate([batch["online_k"][None], batch["target_k"]], axis=0)
 
     # The frozen encoder sees frame t of every sample once; student and EMA model share it.
@@ -409,7 +416,7 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
         if ns:
             feats_src = jax.tree.map(lambda f: f[:ns], feats_s)
             disp_s, depth_s = net.depth(p["depth_head"], feats_src)
-            pe_s, sm_s = photometric_and_smoothness(source, depth_s, disp_s, batch["source_k"],
+            pe_s, sm_s = photometric_and_smoothness(frames_s, depth_s, disp_s, batch["source_k"],
                                                     poses_s, kn_s, s.loss)
 
         magnitude = jax.lax.stop_gradient(jnp.mean(jnp.linalg.norm(poses_t[0, :, :3, 3], axis=-1)))
@@ -514,6 +521,8 @@ def pretrain_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoD
             motion = pick(geometry.mirror_motion(motion), motion)
         k = k.at[:, 2].set(jnp.where(flip, f.intrinsics.cx, k[:, 2]))
     inputs = _jitter(k_jit, frames, s.jitter)
+    # the losses compare the jittered network inputs (the release) or the un-jittered frames
+    loss_frames = inputs if s.loss.jittered_targets else frames
 
     def loss_fn(params):
         stats = dict(state.batch_stats)
@@ -521,7 +530,7 @@ def pretrain_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoD
         disp, depth = net.depth(params["depth_head"], feats)
         poses, st = _poses(net, params, stats, inputs, True)
         stats.update(st)
-        pe, sm = photometric_and_smoothness(frames, depth, disp, k, poses, k_noise, s.loss)
+        pe, sm = photometric_and_smoothness(loss_frames, depth, disp, k, poses, k_noise, s.loss)
         logits = net.semantics(params["semantic_head"], feats)
         ce = losses.bootstrapped_cross_entropy(logits, sem, sem_w,
                                                top_k_fraction=s.loss.top_k_fraction,

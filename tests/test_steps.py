@@ -317,6 +317,133 @@ def test_pose_network_runs_each_group_in_its_own_pass(setup):
     check(state.batch_stats["pose_encoder"], (source, online))
 
 
+class _FixedNet:
+    """A stand-in for CoDEPSNet with its functions: the features are the images, depth (a ramp)
+    and camera motion are set by its parameters. Steps built on it compile quickly and show which images reach
+    the losses and the mixes."""
+
+    def encode(self, params, batch_stats, images, *, train):
+        return (images * params["w"],), batch_stats
+
+    def depth(self, params, features):
+        b, h, w = features[0].shape[:3]
+        ramp = jnp.linspace(0.1, 0.3, h)[:, None, None]  # nearer towards the bottom
+        disp = jnp.broadcast_to(ramp, (b, h, w, 1)) + params["b"]
+        return disp, 1.0 / (0.01 + 9.99 * disp)
+
+    def semantics(self, params, features):
+        return jnp.zeros(features[0].shape[:3] + (14,)) + params["b"]
+
+    def instances(self, params, batch_stats, features, *, train):
+        zeros = jnp.zeros(features[0].shape[:3] + (1,)) + params["b"]
+        return {"center": zeros, "offset": jnp.concatenate([zeros, zeros], -1)}, batch_stats
+
+    def poses(self, params, batch_stats, prev, cur, nxt, *, train):
+        t = params["pose_head"]["t"]
+        to_next = jnp.broadcast_to(jnp.eye(4), (cur.shape[0], 4, 4)).at[:, :3, 3].set(t)
+        return (to_next.at[:, :3, 3].set(-t), to_next), batch_stats
+
+
+def _fixed_state(tx, trainable):
+    params = {"encoder": {"w": jnp.ones(())}, "pose_encoder": {"w": jnp.zeros(())},
+              "depth_head": {"b": jnp.zeros(())}, "pose_head": {"t": jnp.array([0.02, 0.0, 0.05])},
+              "semantic_head": {"b": jnp.zeros(14)}, "instance_head": {"b": jnp.zeros(())}}
+    stats = {m: {} for m in ("encoder", "pose_encoder", "pose_head", "instance_head")}
+    return create_train_state({"params": params, "batch_stats": stats}, tx=tx,
+                              trainable=trainable, key=jax.random.PRNGKey(1), motion_window=4)
+
+
+def _reference_terms(net, params, groups, ks, keys, loss=steps.LossSettings()):
+    """Per-sample (photometric, smoothness) of each group of triplets, concatenated, from the
+    fixed net's depth and motion: the loss functions called on their own."""
+    terms = jax.jit(steps.photometric_and_smoothness, static_argnums=6)  # eager: ~10x slower
+    pes, sms = [], []
+    for frames, k, key in zip(groups, ks, keys):
+        disp, depth = net.depth(params["depth_head"], (frames[:, 1],))
+        (to_prev, to_next), _ = net.poses({m: params[m] for m in POSE}, {}, frames[:, 0],
+                                          frames[:, 1], frames[:, 2], train=True)
+        pe, sm = terms(frames, depth, disp, jnp.asarray(k), jnp.stack([to_prev, to_next], 1),
+                       key, loss)
+        pes.append(pe)
+        sms.append(sm)
+    return np.concatenate(pes), np.concatenate(sms)
+
+
+def test_adaptation_losses_and_mixes_see_the_images_the_release_uses(monkeypatch):
+    """With a jitter that changes the images, the photometric and smoothness terms are those of
+    the jittered network inputs (the online triplet itself is never jittered), not of the plain
+    frames; each mix styles its source image like the *un-jittered* target frame t and pastes the
+    jittered one (mix 1 targets target-replay slot 0)."""
+    recorded = []
+    mixed_images = steps._mixed_images
+
+    def recording(key, **kw):
+        jax.debug.callback(lambda r, t: recorded.append((np.asarray(r), np.asarray(t))),
+                           kw["mix_references"], kw["mix_targets"])
+        return mixed_images(key, **kw)
+
+    monkeypatch.setattr(steps, "_mixed_images", recording)
+    net, tx = _FixedNet(), make_optimizer(1e-3)
+    state = _fixed_state(tx, SETTINGS.trainable)
+    batch = make_batch(np.random.default_rng(9), valid=(1.0, 0.0))
+    online, replay, source = _network_inputs(state, batch)
+    step = jax.jit(functools.partial(steps.adapt_step, net=net, tx=tx, settings=SETTINGS))
+    _, out = step(state, batch)
+    jax.effects_barrier()
+
+    k_noise = jax.random.split(jax.random.fold_in(state.key, state.step), 5)[0]
+    keys = jax.random.split(k_noise)
+    ks = (np.concatenate([batch["online_k"][None], batch["target_k"]]), batch["source_k"])
+    weights = np.array([1.0, 1.0, 0.0, 1.0, 1.0])  # online (not gated), target slots, source
+    jittered = _reference_terms(net, state.params, (jnp.concatenate([online, replay]), source),
+                                ks, keys)
+    matched = _float(steps.match_triplets(batch["source"], np.broadcast_to(batch["online"][1],
+                                                                           (2, HT, WT, 3))))
+    plain = _reference_terms(net, state.params, (_float(np.concatenate([batch["online"][None],
+                                                                        batch["target"]])),
+                                                 matched), ks, keys)
+    for i, name in enumerate(("photometric", "smoothness")):
+        want = np.sum(jittered[i] * weights) / weights.sum()
+        unjittered = np.sum(plain[i] * weights) / weights.sum()
+        np.testing.assert_allclose(float(out[name]), want, rtol=1e-5, err_msg=name)
+        assert abs(unjittered - want) > 1e-3 * abs(want), name
+
+    (references, targets), = recorded
+    np.testing.assert_array_equal(references, np.stack([batch["online"][1], batch["target"][0, 1]]))
+    np.testing.assert_allclose(targets, np.stack([online[0, 1], replay[0, 1]]), atol=1e-6)
+    assert np.abs(targets[1] - _float(batch["target"][0, 1])).max() > 0.05  # jitter did act
+
+
+@pytest.mark.parametrize("jittered_targets", [True, False])
+def test_pretraining_losses_compare_the_jittered_frames(jittered_targets):
+    """The release trains depth on the jittered triplet the networks see; jittered_targets=false
+    compares the plain frames (Monodepth2's convention)."""
+    net, tx = _FixedNet(), make_optimizer(1e-3)
+    b = 2
+    rng = np.random.default_rng(10)
+    zeros = np.zeros((b, HS, WS), np.float32)
+    batch = {"frames": _frames(rng, b, HS, WS), "k": np.tile(K_S, (b, 1)),
+             "semantic": np.zeros((b, HS, WS), np.uint8), "semantic_weights": zeros,
+             "center": zeros[..., None], "center_weights": zeros,
+             "offset": np.zeros((b, HS, WS, 2), np.float32), "offset_weights": zeros}
+    loss = steps.LossSettings(jittered_targets=jittered_targets)
+    settings = steps.PretrainSettings(flip=False, loss=loss)
+    state = _fixed_state(tx, ("encoder", "pose_encoder", "depth_head", "pose_head",
+                              "semantic_head", "instance_head"))
+    _, terms = jax.jit(functools.partial(steps.pretrain_step, net=net, tx=tx, settings=settings))(
+        state, batch)
+    _, k_jit, k_noise = jax.random.split(jax.random.fold_in(state.key, state.step), 3)
+    frames = _float(batch["frames"])
+    jittered = steps._jitter(k_jit, frames, settings.jitter)
+    assert float(jnp.abs(jittered - frames).max()) > 0.05
+    want, other = ([np.mean(t) for t in _reference_terms(net, state.params, (x,), (batch["k"],),
+                                                         (k_noise,))]
+                   for x in ((jittered, frames) if jittered_targets else (frames, jittered)))
+    for i, name in enumerate(("photometric", "smoothness")):
+        np.testing.assert_allclose(float(terms[name]), want[i], rtol=1e-5, err_msg=name)
+        assert abs(other[i] - want[i]) > 1e-3 * abs(want[i]), name
+
+
 def test_source_replay_frames_are_matched_one_by_one_to_the_online_frame():
     """Each frame of a source triplet is histogram-matched to the online frame t on its own (the
     release, skimage per frame); `jointly` matches the stacked triplet with one mapping."""
