@@ -71,6 +71,9 @@ class AdaptSettings:
     motion_gate: bool = True
     motion_factor: float = 10.0
     histogram_matching: bool = True  # source replay styled like the online frame (the paper)
+    # False (the release): each source frame matched to the online frame on its own; True: the
+    # three frames of a triplet matched as one stacked image (one mapping shared by the frames).
+    match_triplets_jointly: bool = False
     jitter: JitterSettings = JitterSettings()
     loss: LossSettings = LossSettings()
     post: PostProcessSettings = PostProcessSettings()
@@ -119,16 +122,19 @@ def _jitter(key: jax.Array, triplets: jax.Array, s: JitterSettings) -> jax.Array
                                   saturation=s.saturation, hue=s.hue)
 
 
-def match_triplets(triplets: jax.Array, references: jax.Array) -> jax.Array:
+def match_triplets(triplets: jax.Array, references: jax.Array, jointly: bool = False) -> jax.Array:
     """Histogram-matches each uint8 triplet [B, 3, H, W, 3] to a reference image [B, Hr, Wr, 3].
 
-    The three frames of a triplet are matched as one image (stacked along the height), so that
-    they all receive the same intensity mapping and stay photometrically consistent.
+    Each frame is matched to the reference on its own (the release: skimage's match_histograms
+    per frame). With `jointly` the three frames are matched as one image (stacked along the
+    height), so that they all receive the same intensity mapping.
     """
     b, f, h, w, c = triplets.shape
-    stacked = triplets.reshape(b, f * h, w, c)
-    matched = jax.vmap(image_ops.match_histograms)(stacked, references)
-    return matched.reshape(b, f, h, w, c)
+    if jointly:
+        stacked = triplets.reshape(b, f * h, w, c)
+        return image_ops.match_histograms(stacked, references).reshape(b, f, h, w, c)
+    return image_ops.match_histograms(
+        triplets, jnp.broadcast_to(references[:, None], (b, f) + references.shape[1:]))
 
 
 def photometric_and_smoothness(frames: jax.Array, depth: jax.Array, disp: jax.Array,
@@ -137,7 +143,9 @@ def photometric_and_smoothness(frames: jax.Array, depth: jax.Array, disp: jax.Ar
     """Per-sample photometric and smoothness losses of triplets.
 
     Args:
-      frames: float [B, 3, H, W, 3] in [0, 1], order (t-1, t, t+1) — the un-jittered images.
+      frames: float [B, 3, H, W, 3] in [0, 1], order (t-1, t, t+1): the images the losses
+        compare (the colour-jittered network inputs or the plain frames, as the caller chooses;
+        `LossSettings.jittered_targets`).
       depth, disp: float [B, H, W, 1] predicted for frame t.
       k: float [B, 4] intrinsics; poses: float [B, 2, 4, 4] (t->t-1, t->t+1).
     Returns:
@@ -237,7 +245,7 @@ def pseudo_labels(logits: jax.Array, confidence_threshold: float = 0.0) -> jax.A
 
 
 def _mixed_images(key, *, source_t, source_sem, source_k, mix_targets, mix_target_labels,
-                  target_k, settings: AdaptSettings):
+                  target_k, settings: AdaptSettings, mix_references=None):
     """Cross-domain mixing (paper Sec. III-C): returns (images float [M, Hs, Ws, 3], labels [M, Hs, Ws]).
 
     Args:
@@ -246,12 +254,15 @@ def _mixed_images(key, *, source_t, source_sem, source_k, mix_targets, mix_targe
       mix_targets: float [M, Ht, Wt, 3] the target image of each mix (as fed to the network).
       mix_target_labels: int [M, Ht, Wt] the EMA model's pseudo-labels of those images.
       target_k: float [M, 4].
+      mix_references: uint8 [M, Hr, Wr, 3] the image each source image is histogram-matched to:
+        the un-jittered target image (the release); None: the mix targets themselves.
     """
     m, hs, ws, _ = source_t.shape
     k_jit, k_mask = jax.random.split(key)
     # 1. style transfer: each source image histogram-matched to its own target image.
     if settings.mix_histogram_matching:
-        styled = jax.vmap(image_ops.match_histograms)(source_t, to_uint8(mix_targets))
+        references = to_uint8(mix_targets) if mix_references is None else mix_references
+        styled = image_ops.match_histograms(source_t, references)
     else:
         styled = source_t
     styled = _jitter(k_jit, to_float(styled)[:, None], settings.jitter)[:, 0]
@@ -306,19 +317,24 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
     nt = target.shape[0]
     ns = batch["source"].shape[0]
     target_valid = batch["target_valid"].astype(jnp.float32)
-    if ns and s.histogram_matching:
+    if ns and s.histogram_matching:  # styled like the (un-jittered) online frame t
         source_hm = match_triplets(batch["source"], jnp.broadcast_to(
-            batch["online"][1], (ns,) + batch["online"].shape[1:]))
-        source = to_float(source_hm)                            # photometric targets
+            batch["online"][1], (ns,) + batch["online"].shape[1:]), s.match_triplets_jointly)
+        source = to_float(source_hm)
     elif ns:
         source = to_float(batch["source"])
     else:  # "online image only" / "target replay" baselines: no source replay at all
         source = jnp.zeros((0,) + batch["source"].shape[1:], jnp.float32)
 
-    # Network inputs: online as is, replay colour-jittered.
+    # Network inputs: online as is, replay colour-jittered (one draw per triplet).
     group_t = jnp.concatenate([online, _jitter(k_jit_t, target, s.jitter)], axis=0)
     group_s = _jitter(k_jit_s, source, s.jitter) if ns else source
-    frames_t = jnp.concatenate([online, target], axis=0)      # un-jittered, for the losses
+    # What the photometric and smoothness losses compare: the network inputs (the release) or
+    # the un-jittered frames.
+    if s.loss.jittered_targets:
+        frames_t, frames_s = group_t, group_s
+    else:
+        frames_t, frames_s = jnp.concatenate([online, target], axis=0), source
     k_t = jnp.concatenate([batch["online_k"][None], batch["target_k"]], axis=0)
 
     # The frozen encoder sees frame t of every sample once; student and EMA model share it.
@@ -345,11 +361,14 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
         use_replay = (idx == 1) & (target_valid[0] > 0 if nt else False)
         idx = jnp.where(use_replay, idx, 0)
         mix_targets = group_t[idx, 1]
+        # the source image is styled like the un-jittered target image (the release)
+        plain_t = jnp.concatenate([batch["online"][None, 1], batch["target"][:, 1]], axis=0)
         mix_labels = pseudo[idx]
         mixed, mixed_labels = _mixed_images(
             k_mix, source_t=batch["source"][:m, 1], source_sem=batch["source_semantic"][:m],
             source_k=batch["source_k"][:m], mix_targets=mix_targets,
-            mix_target_labels=mix_labels, target_k=k_t[idx], settings=s)
+            mix_target_labels=mix_labels, target_k=k_t[idx], settings=s,
+            mix_references=plain_t[idx])
         group_sem = jnp.concatenate([group_s[:, 1], mixed], axis=0)
     else:
         group_sem = group_s[:, 1]
@@ -371,22 +390,33 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
             feats_s = _encode(net, p, stats, group_sem, True)[0] if ns else None
         else:
             feats_t, feats_s = feats_t0, feats_s0
+        # The pose network runs on each group in its own pass, in the release's order: source
+        # replay, the online triplet alone, target replay. In training mode each pass normalises
+        # with its own batch statistics and updates the running ones in turn; while the target
+        # buffer is empty (filler slots only) the release has no target-replay pass, so that
+        # update is dropped.
         train_pose = "pose_encoder" in trainable
-        poses_t, st = _poses(net, p, stats, group_t, train_pose)
+        if ns:
+            poses_s, st = _poses(net, p, stats, group_s, train_pose)
+            if train_pose:
+                stats.update(st)
+        poses_t, st = _poses(net, p, stats, group_t[:1], train_pose)
         if train_pose:
             stats.update(st)
+        if nt:
+            poses_r, st = _poses(net, p, stats, group_t[1:], train_pose)
+            if train_pose:
+                stats.update(select_tree(jnp.any(target_valid > 0), st, _pose_vars(stats)))
+            poses_t = jnp.concatenate([poses_t, poses_r], axis=0)
         disp_t, depth_t = net.depth(p["depth_head"], feats_t)
         kn_t, kn_s = jax.random.split(k_noise)
         pe_t, sm_t = photometric_and_smoothness(frames_t, depth_t, disp_t, k_t, poses_t, kn_t,
                                                 s.loss)
         pe_s = sm_s = jnp.zeros((0,))
         if ns:
-            poses_s, st = _poses(net, p, stats, group_s, train_pose)
-            if train_pose:
-                stats.update(st)
             feats_src = jax.tree.map(lambda f: f[:ns], feats_s)
             disp_s, depth_s = net.depth(p["depth_head"], feats_src)
-            pe_s, sm_s = photometric_and_smoothness(source, depth_s, disp_s, batch["source_k"],
+            pe_s, sm_s = photometric_and_smoothness(frames_s, depth_s, disp_s, batch["source_k"],
                                                     poses_s, kn_s, s.loss)
 
         magnitude = jax.lax.stop_gradient(jnp.mean(jnp.linalg.norm(poses_t[0, :, :3, 3], axis=-1)))
@@ -491,6 +521,8 @@ def pretrain_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoD
             motion = pick(geometry.mirror_motion(motion), motion)
         k = k.at[:, 2].set(jnp.where(flip, f.intrinsics.cx, k[:, 2]))
     inputs = _jitter(k_jit, frames, s.jitter)
+    # the losses compare the jittered network inputs (the release) or the un-jittered frames
+    loss_frames = inputs if s.loss.jittered_targets else frames
 
     def loss_fn(params):
         stats = dict(state.batch_stats)
@@ -498,7 +530,7 @@ def pretrain_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoD
         disp, depth = net.depth(params["depth_head"], feats)
         poses, st = _poses(net, params, stats, inputs, True)
         stats.update(st)
-        pe, sm = photometric_and_smoothness(frames, depth, disp, k, poses, k_noise, s.loss)
+        pe, sm = photometric_and_smoothness(loss_frames, depth, disp, k, poses, k_noise, s.loss)
         logits = net.semantics(params["semantic_head"], feats)
         ce = losses.bootstrapped_cross_entropy(logits, sem, sem_w,
                                                top_k_fraction=s.loss.top_k_fraction,

@@ -204,8 +204,9 @@ def test_pseudo_labels_void_exactly_the_unconfident_pixels():
 @pytest.mark.parametrize("histogram_matching", [True, False])
 def test_mixed_images_paste_target_cells_onto_the_styled_source(histogram_matching):
     """Cut-mix (paper Fig. 3): 2 of 2x4 cells of the target seen through the source camera, with
-    the teacher's labels, on the source image (histogram-matched to the target, skimage) with its
-    own labels. Jitter off; the target camera sees the source's view shifted by 8 whole pixels."""
+    the teacher's labels, on the source image (histogram-matched, skimage, to the reference: the
+    un-jittered target, here a darker image than the pasted one) with its own labels. Jitter off;
+    the target camera sees the source's view shifted by 8 whole pixels."""
     from skimage.exposure import match_histograms
 
     rng = np.random.default_rng(5)
@@ -213,6 +214,7 @@ def test_mixed_images_paste_target_cells_onto_the_styled_source(histogram_matchi
     source = rng.integers(0, 128, (m, hs, ws, 3), dtype=np.uint8)
     source_sem = rng.integers(0, 7, (m, hs, ws)).astype(np.uint8)        # classes 0-6
     target = rng.integers(128, 256, (m, hs, wt, 3), dtype=np.uint8)
+    reference = (target // 2 + rng.integers(0, 40, target.shape)).astype(np.uint8)
     pseudo = rng.integers(7, 14, (m, hs, wt)).astype(np.int32)             # classes 7-13
     k_s = np.tile([20.0, 20.0, 15.5, 7.5], (m, 1)).astype(np.float32)
     k_t = np.tile([20.0, 20.0, 23.5, 7.5], (m, 1)).astype(np.float32)
@@ -220,10 +222,11 @@ def test_mixed_images_paste_target_cells_onto_the_styled_source(histogram_matchi
     settings = steps.AdaptSettings(jitter=no_jitter, mix_histogram_matching=histogram_matching)
     images, labels = jax.jit(functools.partial(steps._mixed_images, settings=settings))(
         jax.random.PRNGKey(2), source_t=source, source_sem=source_sem, source_k=k_s,
-        mix_targets=jnp.asarray(target, jnp.float32) / 255, mix_target_labels=pseudo, target_k=k_t)
+        mix_targets=jnp.asarray(target, jnp.float32) / 255, mix_target_labels=pseudo, target_k=k_t,
+        mix_references=reference)
     images, labels = np.asarray(images), np.asarray(labels)
     for i in range(m):
-        styled = (match_histograms(source[i], target[i], channel_axis=-1) if histogram_matching
+        styled = (match_histograms(source[i], reference[i], channel_axis=-1) if histogram_matching
                   else source[i]).astype(np.float32) / 255
         seen = target[i, :, 8:8 + ws].astype(np.float32) / 255
         pasted = labels[i] >= 7
@@ -233,6 +236,233 @@ def test_mixed_images_paste_target_cells_onto_the_styled_source(histogram_matchi
         np.testing.assert_array_equal(labels[i][~pasted], source_sem[i][~pasted])
         np.testing.assert_allclose(images[i][pasted], seen[pasted], atol=1e-5)
         np.testing.assert_allclose(images[i][~pasted], styled[~pasted], atol=1.01 / 255)
+
+
+POSE = ("pose_encoder", "pose_head")
+
+
+def _float(images):
+    return jnp.asarray(images, jnp.float32) / 255
+
+
+def _network_inputs(state, batch, settings=SETTINGS):
+    """The step's network inputs, rebuilt with its keys: (online [1, 3, ...] as is, target replay
+    and source replay colour-jittered; the source first matched frame by frame to online frame t)."""
+    _, k_jit_t, k_jit_s, _, _ = jax.random.split(jax.random.fold_in(state.key, state.step), 5)
+    refs = np.broadcast_to(batch["online"][1], (len(batch["source"]),) + batch["online"].shape[1:])
+    source = _float(jax.jit(steps.match_triplets)(batch["source"], refs))
+    return (_float(batch["online"])[None], steps._jitter(k_jit_t, _float(batch["target"]), settings.jitter),
+            steps._jitter(k_jit_s, source, settings.jitter))
+
+
+def _pose_bn1_moments(kernel, triplets):
+    """float64 (mean, biased variance) [64] of the pose encoder's first convolution over a batch
+    of triplets, for the pairs (t-1, t) then (t, t+1): what its first BatchNorm normalises with."""
+    mean = np.tile([0.485, 0.456, 0.406], 2)
+    std = np.tile([0.229, 0.224, 0.225], 2)
+    out = []
+    for a, b in ((0, 1), (1, 2)):
+        pair = (jnp.concatenate([triplets[:, a], triplets[:, b]], -1) - mean) / std
+        y = np.asarray(jax.lax.conv_general_dilated(
+            pair.astype(jnp.float32), kernel, (2, 2), ((3, 3), (3, 3)),
+            dimension_numbers=("NHWC", "HWIO", "NHWC")), np.float64)
+        out.append((y.mean((0, 1, 2)), y.var((0, 1, 2))))
+    return out
+
+
+def test_pose_network_runs_each_group_in_its_own_pass(setup):
+    """Online triplet, target replay and source replay go through the train-mode pose network in
+    separate passes (the release): the online pose is that of the online triplet alone, whatever
+    the target slots hold, and the running statistics take each pass's batch moments in turn
+    (momentum 0.1, torch's convention): source, online, target replay; none from an empty buffer."""
+    net, _, step, fresh = setup
+    rng = np.random.default_rng(8)
+    batch = make_batch(rng, valid=(1.0, 1.0))
+    state = fresh()
+    online, replay, source = _network_inputs(state, batch)
+    new_state, out = step(state, batch)
+    pv, sv = ({k: tree[k] for k in POSE} for tree in (state.params, state.batch_stats))
+
+    def online_motion(triplets):  # the online sample is triplets[0]
+        (to_prev, to_next), _ = net.poses(pv, sv, triplets[:, 0], triplets[:, 1], triplets[:, 2],
+                                          train=True)
+        return np.mean([np.linalg.norm(np.asarray(x)[0, :3, 3]) for x in (to_prev, to_next)])
+
+    alone = online_motion(online)
+    np.testing.assert_allclose(float(out["motion"]), alone, rtol=1e-4)  # eager vs jit rounding
+    pooled = online_motion(jnp.concatenate([online, replay]))  # one pass with the target slots
+    assert abs(pooled - alone) > 1e-2 * alone
+    _, other = step(fresh(), dict(batch, target=255 - batch["target"]))
+    np.testing.assert_allclose(float(other["motion"]), float(out["motion"]), rtol=1e-6)
+    assert len(TRACES) == 1
+
+    kernel = state.params["pose_encoder"]["conv1"]["kernel"]
+
+    def running(groups):
+        mean, var = np.zeros(64), np.ones(64)
+        for group in groups:
+            for m, v in _pose_bn1_moments(kernel, group):
+                mean, var = 0.9 * mean + 0.1 * m, 0.9 * var + 0.1 * v
+        return mean, var
+
+    def check(stats, groups):
+        mean, var = running(groups)
+        np.testing.assert_allclose(np.asarray(stats["bn1"]["mean"]), mean, rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(stats["bn1"]["var"]), var, rtol=1e-4, atol=1e-6)
+
+    check(new_state.batch_stats["pose_encoder"], (source, online, replay))
+    empty = make_batch(rng, valid=(0.0, 0.0))  # filler slots only: no target-replay pass
+    online, _, source = _network_inputs(fresh(), empty)
+    state, _ = step(fresh(), empty)
+    check(state.batch_stats["pose_encoder"], (source, online))
+
+
+class _FixedNet:
+    """A stand-in for CoDEPSNet with its functions: the features are the images, depth (a ramp)
+    and camera motion are set by its parameters. Steps built on it compile quickly and show which images reach
+    the losses and the mixes."""
+
+    def encode(self, params, batch_stats, images, *, train):
+        return (images * params["w"],), batch_stats
+
+    def depth(self, params, features):
+        b, h, w = features[0].shape[:3]
+        ramp = jnp.linspace(0.1, 0.3, h)[:, None, None]  # nearer towards the bottom
+        disp = jnp.broadcast_to(ramp, (b, h, w, 1)) + params["b"]
+        return disp, 1.0 / (0.01 + 9.99 * disp)
+
+    def semantics(self, params, features):
+        return jnp.zeros(features[0].shape[:3] + (14,)) + params["b"]
+
+    def instances(self, params, batch_stats, features, *, train):
+        zeros = jnp.zeros(features[0].shape[:3] + (1,)) + params["b"]
+        return {"center": zeros, "offset": jnp.concatenate([zeros, zeros], -1)}, batch_stats
+
+    def poses(self, params, batch_stats, prev, cur, nxt, *, train):
+        t = params["pose_head"]["t"]
+        to_next = jnp.broadcast_to(jnp.eye(4), (cur.shape[0], 4, 4)).at[:, :3, 3].set(t)
+        return (to_next.at[:, :3, 3].set(-t), to_next), batch_stats
+
+
+def _fixed_state(tx, trainable):
+    params = {"encoder": {"w": jnp.ones(())}, "pose_encoder": {"w": jnp.zeros(())},
+              "depth_head": {"b": jnp.zeros(())}, "pose_head": {"t": jnp.array([0.02, 0.0, 0.05])},
+              "semantic_head": {"b": jnp.zeros(14)}, "instance_head": {"b": jnp.zeros(())}}
+    stats = {m: {} for m in ("encoder", "pose_encoder", "pose_head", "instance_head")}
+    return create_train_state({"params": params, "batch_stats": stats}, tx=tx,
+                              trainable=trainable, key=jax.random.PRNGKey(1), motion_window=4)
+
+
+def _reference_terms(net, params, groups, ks, keys, loss=steps.LossSettings()):
+    """Per-sample (photometric, smoothness) of each group of triplets, concatenated, from the
+    fixed net's depth and motion: the loss functions called on their own."""
+    terms = jax.jit(steps.photometric_and_smoothness, static_argnums=6)  # eager: ~10x slower
+    pes, sms = [], []
+    for frames, k, key in zip(groups, ks, keys):
+        disp, depth = net.depth(params["depth_head"], (frames[:, 1],))
+        (to_prev, to_next), _ = net.poses({m: params[m] for m in POSE}, {}, frames[:, 0],
+                                          frames[:, 1], frames[:, 2], train=True)
+        pe, sm = terms(frames, depth, disp, jnp.asarray(k), jnp.stack([to_prev, to_next], 1),
+                       key, loss)
+        pes.append(pe)
+        sms.append(sm)
+    return np.concatenate(pes), np.concatenate(sms)
+
+
+def test_adaptation_losses_and_mixes_see_the_images_the_release_uses(monkeypatch):
+    """With a jitter that changes the images, the photometric and smoothness terms are those of
+    the jittered network inputs (the online triplet itself is never jittered), not of the plain
+    frames; each mix styles its source image like the *un-jittered* target frame t and pastes the
+    jittered one (mix 1 targets target-replay slot 0)."""
+    recorded = []
+    mixed_images = steps._mixed_images
+
+    def recording(key, **kw):
+        jax.debug.callback(lambda r, t: recorded.append((np.asarray(r), np.asarray(t))),
+                           kw["mix_references"], kw["mix_targets"])
+        return mixed_images(key, **kw)
+
+    monkeypatch.setattr(steps, "_mixed_images", recording)
+    net, tx = _FixedNet(), make_optimizer(1e-3)
+    state = _fixed_state(tx, SETTINGS.trainable)
+    batch = make_batch(np.random.default_rng(9), valid=(1.0, 0.0))
+    online, replay, source = _network_inputs(state, batch)
+    step = jax.jit(functools.partial(steps.adapt_step, net=net, tx=tx, settings=SETTINGS))
+    _, out = step(state, batch)
+    jax.effects_barrier()
+
+    k_noise = jax.random.split(jax.random.fold_in(state.key, state.step), 5)[0]
+    keys = jax.random.split(k_noise)
+    ks = (np.concatenate([batch["online_k"][None], batch["target_k"]]), batch["source_k"])
+    weights = np.array([1.0, 1.0, 0.0, 1.0, 1.0])  # online (not gated), target slots, source
+    jittered = _reference_terms(net, state.params, (jnp.concatenate([online, replay]), source),
+                                ks, keys)
+    matched = _float(steps.match_triplets(batch["source"], np.broadcast_to(batch["online"][1],
+                                                                           (2, HT, WT, 3))))
+    plain = _reference_terms(net, state.params, (_float(np.concatenate([batch["online"][None],
+                                                                        batch["target"]])),
+                                                 matched), ks, keys)
+    for i, name in enumerate(("photometric", "smoothness")):
+        want = np.sum(jittered[i] * weights) / weights.sum()
+        unjittered = np.sum(plain[i] * weights) / weights.sum()
+        np.testing.assert_allclose(float(out[name]), want, rtol=1e-5, err_msg=name)
+        assert abs(unjittered - want) > 1e-3 * abs(want), name
+
+    (references, targets), = recorded
+    np.testing.assert_array_equal(references, np.stack([batch["online"][1], batch["target"][0, 1]]))
+    np.testing.assert_allclose(targets, np.stack([online[0, 1], replay[0, 1]]), atol=1e-6)
+    assert np.abs(targets[1] - _float(batch["target"][0, 1])).max() > 0.05  # jitter did act
+
+
+@pytest.mark.parametrize("jittered_targets", [True, False])
+def test_pretraining_losses_compare_the_jittered_frames(jittered_targets):
+    """The release trains depth on the jittered triplet the networks see; jittered_targets=false
+    compares the plain frames (Monodepth2's convention)."""
+    net, tx = _FixedNet(), make_optimizer(1e-3)
+    b = 2
+    rng = np.random.default_rng(10)
+    zeros = np.zeros((b, HS, WS), np.float32)
+    batch = {"frames": _frames(rng, b, HS, WS), "k": np.tile(K_S, (b, 1)),
+             "semantic": np.zeros((b, HS, WS), np.uint8), "semantic_weights": zeros,
+             "center": zeros[..., None], "center_weights": zeros,
+             "offset": np.zeros((b, HS, WS, 2), np.float32), "offset_weights": zeros}
+    loss = steps.LossSettings(jittered_targets=jittered_targets)
+    settings = steps.PretrainSettings(flip=False, loss=loss)
+    state = _fixed_state(tx, ("encoder", "pose_encoder", "depth_head", "pose_head",
+                              "semantic_head", "instance_head"))
+    _, terms = jax.jit(functools.partial(steps.pretrain_step, net=net, tx=tx, settings=settings))(
+        state, batch)
+    _, k_jit, k_noise = jax.random.split(jax.random.fold_in(state.key, state.step), 3)
+    frames = _float(batch["frames"])
+    jittered = steps._jitter(k_jit, frames, settings.jitter)
+    assert float(jnp.abs(jittered - frames).max()) > 0.05
+    want, other = ([np.mean(t) for t in _reference_terms(net, state.params, (x,), (batch["k"],),
+                                                         (k_noise,))]
+                   for x in ((jittered, frames) if jittered_targets else (frames, jittered)))
+    for i, name in enumerate(("photometric", "smoothness")):
+        np.testing.assert_allclose(float(terms[name]), want[i], rtol=1e-5, err_msg=name)
+        assert abs(other[i] - want[i]) > 1e-3 * abs(want[i]), name
+
+
+def test_source_replay_frames_are_matched_one_by_one_to_the_online_frame():
+    """Each frame of a source triplet is histogram-matched to the online frame t on its own (the
+    release, skimage per frame); `jointly` matches the stacked triplet with one mapping."""
+    from skimage.exposure import match_histograms
+
+    rng = np.random.default_rng(12)
+    # the scene brightens along the triplet, so per-frame and joint matching differ
+    triplets = np.stack([rng.integers(0, 90 + 80 * f, (2, 16, 24, 3)) for f in range(3)],
+                        axis=1).astype(np.uint8)
+    refs = rng.integers(60, 256, (2, 20, 28, 3)).astype(np.uint8)
+    got = np.asarray(steps.match_triplets(triplets, refs)).astype(int)
+    joint = np.asarray(steps.match_triplets(triplets, refs, True)).astype(int)
+    for i in range(2):
+        stacked = match_histograms(triplets[i].reshape(48, 24, 3), refs[i], channel_axis=-1)
+        assert np.abs(joint[i] - stacked.reshape(3, 16, 24, 3).astype(int)).max() <= 1
+        for f in range(3):
+            diff = np.abs(got[i, f] - match_histograms(triplets[i, f], refs[i], channel_axis=-1))
+            assert diff.max() <= 1 and np.mean(diff == 0) > 0.99
+    assert np.abs(joint - got).mean() > 10
 
 
 _PARALLEL = textwrap.dedent("""
