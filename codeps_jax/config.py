@@ -198,6 +198,9 @@ class AdaptConfig:
     motion_gate: MotionGateConfig = MotionGateConfig()
     color_jitter: ColorJitterConfig = ColorJitterConfig()
     histogram_matching: bool = True  # source replay histogram-matched to the online frame
+    # false (the release): each source frame matched on its own; true: the three frames of a
+    # triplet matched as one stacked image, so they share one mapping and stay consistent.
+    match_triplets_jointly: bool = False
     adapt_fraction: float = 0.7
     checkpoint_every: int = 50
     keep_checkpoints: int = 2

@@ -68,6 +68,8 @@ class AdaptSettings:
     mix_confidence: float = 0.0  # pseudo-labels below this EMA confidence are void (0: none)
     mix_histogram_matching: bool = True  # each mix's source image styled like its target image
     mix_target_labels: str = "ema"  # ema (pseudo-labels) | ground_truth (batch["mix_ground_truth"])
+    mix_exact_cells: bool = True  # False: the release's cut-mix cells, 1 px short
+    mix_ignore_out_of_view: bool = True  # False: the release's black pixels, border-padded labels
     motion_gate: bool = True
     motion_factor: float = 10.0
     histogram_matching: bool = True  # source replay styled like the online frame (the paper)
@@ -268,7 +270,8 @@ def _mixed_images(key, *, source_t, source_sem, source_k, mix_targets, mix_targe
     styled = _jitter(k_jit, to_float(styled)[:, None], settings.jitter)[:, 0]
     # 2. the target image seen through the source camera (constant depth).
     warped, warped_labels = image_ops.warp_to_camera(
-        mix_targets, mix_target_labels, intrinsics(target_k), intrinsics(source_k), (hs, ws))
+        mix_targets, mix_target_labels, intrinsics(target_k), intrinsics(source_k), (hs, ws),
+        ignore_out_of_view=settings.mix_ignore_out_of_view)
     # 3. paste: grid cells of the warped target (cut-mix) or source classes (DACS class-mix).
     keys = jax.random.split(k_mask, m)
     source_sem = source_sem.astype(jnp.int32)
@@ -280,7 +283,7 @@ def _mixed_images(key, *, source_t, source_sem, source_k, mix_targets, mix_targe
     else:
         masks = jax.vmap(lambda k: image_ops.cutmix_mask(
             k, (hs, ws), rows=settings.mix_rows, cols=settings.mix_cols,
-            num_cells=settings.mix_cells))(keys)
+            num_cells=settings.mix_cells, exact_cells=settings.mix_exact_cells))(keys)
         images = jnp.where(masks[..., None], warped, styled)
         labels = jnp.where(masks, warped_labels, source_sem)
     return images, labels
@@ -288,7 +291,7 @@ def _mixed_images(key, *, source_t, source_sem, source_k, mix_targets, mix_targe
 
 def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPSNet,
                tx: optax.GradientTransformation, settings: AdaptSettings):
-    """One online update (DESIGN §2, §6): everything for one incoming frame in one call.
+    """One online update: everything for one incoming frame in one call.
 
     Args:
       state: the TrainState.

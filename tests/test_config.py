@@ -7,7 +7,8 @@ import pytest
 from codeps_jax.config import Config, ConfigError, dump_config, from_dict, load_config
 from codeps_jax.demo import packaged_config
 
-CONFIGS = sorted(Path(__file__).resolve().parent.parent.joinpath("configs").rglob("*.yaml"))
+ROOT = Path(__file__).resolve().parent.parent
+CONFIGS = sorted(ROOT.joinpath("configs").rglob("*.yaml"))
 
 
 def test_configs_are_shipped():
@@ -78,3 +79,43 @@ def test_missing_and_malformed_files(tmp_path):
     loop.write_text("base: loop.yaml\n")
     with pytest.raises(ConfigError, match="includes itself"):
         load_config(loop)
+
+
+# Every option that restores one of the release's behaviours (docs/differences.md), with the
+# release's value; and the options beyond the release, whose defaults must be the release's.
+RELEASE_OPTIONS = {
+    "losses.semantic_loss.on_probabilities": True,
+    "losses.photometric.on_normalized": True,
+    "losses.instance_loss.weighted": False,
+    "adapt.mixing.exact_cells": False,
+    "adapt.mixing.ignore_out_of_view": False,
+    "eval.panoptic_ground_truth": "release",
+}
+RELEASE_DEFAULTS = {
+    "losses.photometric.downscale": "bilinear",
+    "losses.photometric.jittered_targets": True,
+    "adapt.match_triplets_jointly": False,
+    "adapt.mixing.confidence_threshold": 0.0,
+    "adapt.mixing.histogram_matching": True,
+    "adapt.histogram_matching": True,
+}
+
+
+def _value(config, dotted):
+    for part in dotted.split("."):
+        config = getattr(config, part)
+    return config
+
+
+def test_official_weights_config_restores_every_release_behaviour():
+    official = load_config(ROOT / "configs" / "official_weights.yaml")
+    default = load_config(None)
+    for key, release in RELEASE_OPTIONS.items():
+        assert _value(official, key) == release, key
+        assert _value(default, key) != release, key  # a difference that the page documents
+    for key, release in RELEASE_DEFAULTS.items():
+        assert _value(official, key) == release, key
+        assert _value(default, key) == release, key
+    differences = (ROOT / "docs" / "differences.md").read_text()
+    for key in {**RELEASE_OPTIONS, **RELEASE_DEFAULTS}:
+        assert f"`{key}" in differences, key

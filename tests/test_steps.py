@@ -238,6 +238,29 @@ def test_mixed_images_paste_target_cells_onto_the_styled_source(histogram_matchi
         np.testing.assert_allclose(images[i][~pasted], styled[~pasted], atol=1.01 / 255)
 
 
+def test_mixed_images_with_the_releases_cells_and_padding():
+    """mix_exact_cells=False pastes the release's cells (each (8-1) x (8-1) on 16x32 / 2x4);
+    mix_ignore_out_of_view=False pastes border-padded labels where the target camera sees nothing."""
+    rng = np.random.default_rng(6)
+    m, hs, ws, wt = 2, 16, 32, 24
+    source = rng.integers(0, 128, (m, hs, ws, 3), dtype=np.uint8)
+    source_sem = rng.integers(0, 7, (m, hs, ws)).astype(np.uint8)
+    target = rng.integers(128, 256, (m, hs, wt, 3), dtype=np.uint8)
+    pseudo = rng.integers(7, 14, (m, hs, wt)).astype(np.int32)
+    k = np.tile([20.0, 20.0, 15.5, 7.5], (m, 1)).astype(np.float32)  # the target sees less
+    k_t = np.tile([20.0, 20.0, 11.5, 7.5], (m, 1)).astype(np.float32)
+    for exact, ignore in ((True, True), (False, False)):
+        settings = steps.AdaptSettings(mix_exact_cells=exact, mix_ignore_out_of_view=ignore)
+        _, labels = jax.jit(functools.partial(steps._mixed_images, settings=settings))(
+            jax.random.PRNGKey(3), source_t=source, source_sem=source_sem, source_k=k,
+            mix_targets=jnp.asarray(target, jnp.float32) / 255, mix_target_labels=pseudo,
+            target_k=k_t)
+        labels = np.asarray(labels)
+        pasted = (labels >= 7) | (labels == 255)
+        assert pasted.sum() == m * 2 * (64 if exact else 49)
+        assert (labels == 255).any() == ignore
+
+
 POSE = ("pose_encoder", "pose_head")
 
 
