@@ -17,6 +17,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import numpy as np  # noqa: E402
 
 from codeps_jax.data import synthetic  # noqa: E402
+from codeps_jax.report import contact_sheet  # noqa: E402
 
 
 def benchmark(domain: str, frames: int, hw: tuple[int, int], seed: int = 0) -> dict:
@@ -39,7 +40,7 @@ def write_sheets(out_dir: str, seed: int = 0) -> list[str]:
     os.makedirs(out_dir, exist_ok=True)
     for domain in synthetic.DOMAINS:
         seq = synthetic.render_sequence(domain, 40, None, seed=seed)
-        sheet = synthetic.contact_sheet(seq, (0, 13, 26, 39))
+        sheet = contact_sheet(seq, (0, 13, 26, 39))
         path = os.path.join(out_dir, f"synthetic_{domain}.png")
         cv2.imwrite(path, sheet[..., ::-1])
         paths.append(path)

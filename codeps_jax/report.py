@@ -302,6 +302,16 @@ def instance_color(class_id: int, instance_id: int) -> tuple[int, int, int]:
     return tuple(int(c) for c in np.clip(np.round(color), 0, 255))
 
 
+def colorize_instance(instance: np.ndarray) -> np.ndarray:
+    """A random but stable colour per instance id, black where there is none."""
+    ids = instance.astype(np.int64)
+    h = (ids * 2654435761) & 0xFFFFFF
+    rgb = np.stack([(h >> 16) & 255, (h >> 8) & 255, h & 255], -1).astype(np.uint8)
+    rgb = (rgb // 2 + 100).astype(np.uint8)
+    rgb[ids == 0] = 0
+    return rgb
+
+
 def panoptic_overlay(image: np.ndarray, panoptic: np.ndarray, alpha: float = 0.5) -> np.ndarray:
     """Blends the panoptic map over the image and draws white instance boundaries.
 
@@ -418,6 +428,29 @@ def before_after_strip(images: Sequence[np.ndarray], before: Sequence[Mapping[st
     titles = ("RGB", "depth before", "depth after", "panoptic before", "panoptic after")
     header = _put_header(body.shape[1], max(14, min(24, hw[1] // 8)), titles, hw[1])
     return np.concatenate([header, body], axis=0)
+
+
+def contact_sheet(seq: dict, frames: tuple[int, ...] | None = None) -> np.ndarray:
+    """A grid (rows: frames; columns: RGB, depth, semantics, instances) of a synthetic sequence.
+
+    Args:
+      seq: the dict of `synthetic.render_sequence`.
+      frames: frame indices to show (default: 4 spread over the sequence).
+    Returns:
+      uint8 [rows*H + gaps, 4*W + gaps, 3] RGB.
+    """
+    n = len(seq["rgb"])
+    if frames is None:
+        frames = tuple(sorted(set(np.linspace(0, n - 1, min(4, n)).round().astype(int).tolist())))
+    h, w = seq["rgb"].shape[1:3]
+    gap = 2
+    sheet = np.full((len(frames) * (h + gap) - gap, 4 * (w + gap) - gap, 3), 255, np.uint8)
+    for r, t in enumerate(frames):
+        tiles = (seq["rgb"][t], colorize_depth(seq["depth"][t]),
+                 colorize_semantic(seq["semantic"][t]), colorize_instance(seq["instance"][t]))
+        for c, tile in enumerate(tiles):
+            sheet[r * (h + gap):r * (h + gap) + h, c * (w + gap):c * (w + gap) + w] = tile
+    return sheet
 
 
 def save_png(path: str | os.PathLike, rgb: np.ndarray) -> None:

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from codeps_jax import losses
+from codeps_jax import losses, report
 from codeps_jax.classes import NUM_CLASSES, SKY, THING_IDS
 from codeps_jax.data import synthetic
 from codeps_jax.data.sample import Sample
@@ -258,7 +258,7 @@ def test_bad_arguments_raise_user_error():
 
 
 def test_contact_sheet_shape(source_seq):
-    sheet = synthetic.contact_sheet(source_seq, (0, 5))
+    sheet = report.contact_sheet(source_seq, (0, 5))
     assert sheet.dtype == np.uint8 and sheet.shape == (2 * 64 + 2, 4 * 128 + 6, 3)
 
 

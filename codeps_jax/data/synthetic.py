@@ -37,8 +37,7 @@ from codeps_jax.errors import UserError
 
 __all__ = [
     "DOMAINS", "DomainStyle", "STYLES", "STYLE_GROUPS", "domain_style", "default_hw",
-    "domain_intrinsics", "render_sequence", "true_geometry", "SyntheticSequence", "contact_sheet",
-    "colorize_instance",
+    "domain_intrinsics", "render_sequence", "true_geometry", "SyntheticSequence",
 ]
 
 DOMAINS: tuple[str, ...] = ("source", "target", "dusk", "midway")
@@ -1105,41 +1104,3 @@ class SyntheticSequence:
             np.save(self._cache_path("counts.npy"), counts)
         self._counts = counts
         return counts
-
-
-# ----------------------------------------------------------------------------------------------
-# Pictures
-
-def colorize_instance(instance: np.ndarray) -> np.ndarray:
-    """A random but stable colour per instance id, black where there is none."""
-    ids = instance.astype(np.int64)
-    h = (ids * 2654435761) & 0xFFFFFF
-    rgb = np.stack([(h >> 16) & 255, (h >> 8) & 255, h & 255], -1).astype(np.uint8)
-    rgb = (rgb // 2 + 100).astype(np.uint8)
-    rgb[ids == 0] = 0
-    return rgb
-
-
-def contact_sheet(seq: dict, frames: tuple[int, ...] | None = None) -> np.ndarray:
-    """A grid (rows: frames; columns: RGB, depth, semantics, instances) of a rendered sequence.
-
-    Args:
-      seq: the dict of `render_sequence`.
-      frames: frame indices to show (default: 4 spread over the sequence).
-    Returns:
-      uint8 [rows*H + gaps, 4*W + gaps, 3] RGB.
-    """
-    from codeps_jax.report import colorize_depth, colorize_semantic  # the one place for colour maps
-
-    n = len(seq["rgb"])
-    if frames is None:
-        frames = tuple(sorted(set(np.linspace(0, n - 1, min(4, n)).round().astype(int).tolist())))
-    h, w = seq["rgb"].shape[1:3]
-    gap = 2
-    sheet = np.full((len(frames) * (h + gap) - gap, 4 * (w + gap) - gap, 3), 255, np.uint8)
-    for r, t in enumerate(frames):
-        tiles = (seq["rgb"][t], colorize_depth(seq["depth"][t]),
-                 colorize_semantic(seq["semantic"][t]), colorize_instance(seq["instance"][t]))
-        for c, tile in enumerate(tiles):
-            sheet[r * (h + gap):r * (h + gap) + h, c * (w + gap):c * (w + gap) + w] = tile
-    return sheet
