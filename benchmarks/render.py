@@ -22,7 +22,7 @@ from codeps_jax.report import contact_sheet  # noqa: E402
 
 def benchmark(domain: str, frames: int, hw: tuple[int, int], seed: int = 0) -> dict:
     """Renders `frames` frames (after one warm-up frame) and returns the timing."""
-    scene = synthetic._Scene(domain, frames + 1, hw, seed, "train")
+    scene = synthetic.Scene(domain, frames + 1, hw, seed, "train")
     scene.render(0)
     start = time.perf_counter()
     for t in range(1, frames + 1):

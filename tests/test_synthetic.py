@@ -121,17 +121,17 @@ def test_photometric_loss_is_lowest_at_the_true_depth_and_pose():
 
 
 def test_supersampled_pixel_is_the_mean_of_its_sub_pixel_rays():
-    """Independent of the fine-grid interleaving in `_Scene.render`: nine renders at the image's
+    """Independent of the fine-grid interleaving in `Scene.render`: nine renders at the image's
     own size, each with the principal point shifted by a sub-pixel offset, averaged."""
     s = 3
-    fine = synthetic._Scene("target", 4, (16, 40), 0, "train", supersample=s)
-    point = synthetic._Scene("target", 4, (16, 40), 0, "train", supersample=1)
+    fine = synthetic.Scene("target", 4, (16, 40), 0, "train", supersample=s)
+    point = synthetic.Scene("target", 4, (16, 40), 0, "train", supersample=1)
     t = 2
     got = fine.render(t)
     fx, fy, cx, cy = (float(v) for v in point.intrinsics)
     offsets = (np.arange(s) - s // 2) / s
-    imgs = [synthetic._render_frame(point.world, point.style, np.array([fx, fy, cx - du, cy - dv]),
-                                    point.hw, point.poses[t], t, point.noise_seed)["rgb"]
+    imgs = [synthetic.render_frame(point.world, point.style, np.array([fx, fy, cx - du, cy - dv]),
+                                   point.hw, point.poses[t], t, point.noise_seed)["rgb"]
             for dv in offsets for du in offsets]
     want = np.round(np.mean(imgs, 0) * 255.0)
     assert np.abs(got["rgb"].astype(float) - want).max() <= 1.0   # float summation order only
@@ -141,7 +141,7 @@ def test_supersampled_pixel_is_the_mean_of_its_sub_pixel_rays():
         np.testing.assert_array_equal(got[k], centre[k])
     assert np.abs(got["rgb"].astype(float) - centre["rgb"]).mean() > 1.0   # it does filter
     with pytest.raises(UserError, match="odd"):
-        synthetic._Scene("target", 4, (16, 40), 0, "train", supersample=2)
+        synthetic.Scene("target", 4, (16, 40), 0, "train", supersample=2)
 
 
 def test_supersampled_dataset_has_its_own_identity_and_the_same_labels(tmp_path):
@@ -170,7 +170,7 @@ def test_supersampling_lowers_the_photometric_error_of_the_true_geometry():
     """The point of the box filter: at small sizes, point-sampled texture aliases into noise that
     changes from frame to frame; the filtered world warps onto itself better."""
     def errors(supersample):
-        scene = synthetic._Scene("source", 8, (32, 64), 1, "train", supersample=supersample)
+        scene = synthetic.Scene("source", 8, (32, 64), 1, "train", supersample=supersample)
         frames = [scene.render(t) for t in range(8)]
         seq = {k: np.stack([f[k] for f in frames]) for k in frames[0]}
         seq.update(intrinsics=scene.intrinsics, poses=scene.poses)
@@ -187,7 +187,7 @@ def test_supersampling_lowers_the_photometric_error_of_the_true_geometry():
 
 
 def test_stops_have_exactly_zero_motion_and_identical_frames():
-    scene = synthetic._Scene("dusk", 300, (16, 48), 0, "train")
+    scene = synthetic.Scene("dusk", 300, (16, 48), 0, "train")
     steps = np.linalg.norm(np.diff(scene.poses[:, :3, 3], axis=0), axis=1)
     stopped = np.nonzero(steps == 0)[0]
     assert len(stopped) >= 3 and steps.max() < 2.5 and steps.mean() > 0.4
@@ -209,8 +209,8 @@ def test_domain_gap_is_real():
     assert (tgt_mean[0] - tgt_mean[2]) - (src_mean[0] - src_mean[2]) > 5.0
     assert dusk_mean.mean() < 0.6 * src_mean.mean()
     # Classes: the source is a street canyon (buildings), the target green (vegetation+terrain).
-    veg = [synthetic._CLS["vegetation"], synthetic._CLS["terrain"]]
-    assert src_freq[synthetic._CLS["building"]] > 1.5 * tgt_freq[synthetic._CLS["building"]]
+    veg = [synthetic.CLASS_ID["vegetation"], synthetic.CLASS_ID["terrain"]]
+    assert src_freq[synthetic.CLASS_ID["building"]] > 1.5 * tgt_freq[synthetic.CLASS_ID["building"]]
     assert tgt_freq[veg].sum() > 3 * src_freq[veg].sum()
     # Total variation distance between class distributions.
     assert 0.5 * np.abs(src_freq - tgt_freq).sum() > 0.2
@@ -285,7 +285,7 @@ def test_interpolated_style_ends_and_middle():
 
 def test_midway_domain_lies_between_source_and_target():
     stats = {d: _stats(d) for d in ("source", "target", "midway")}
-    veg = [synthetic._CLS["vegetation"], synthetic._CLS["terrain"]]
+    veg = [synthetic.CLASS_ID["vegetation"], synthetic.CLASS_ID["terrain"]]
     share = {d: stats[d][2][veg].sum() for d in stats}
     assert share["source"] < share["midway"] < share["target"]
     warm = {d: stats[d][0][0] - stats[d][0][2] for d in stats}
