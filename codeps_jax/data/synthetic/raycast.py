@@ -66,6 +66,16 @@ def camera_rays(k: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
 
 def render_frame(world: World, style: DomainStyle, k: np.ndarray, hw: tuple[int, int],
                  pose: np.ndarray, frame: int, seed: int, d_cam: np.ndarray | None = None) -> dict:
+    """Renders frame ``frame`` of ``world`` seen from camera-to-world ``pose`` [4, 4].
+
+    Args:
+      k: (fx, fy, cx, cy) in pixels of an image of size ``hw`` = (H, W).
+      seed: the texture noise's seed.
+      d_cam: `camera_rays(k, hw)` when the caller keeps them from frame to frame.
+    Returns:
+      `shading.shade`'s dict: rgb float32 [H, W, 3] in [0, 1], depth float32 [H, W] (0 on sky),
+      semantic uint8, instance int32 and moving bool [H, W].
+    """
     h, w = hw
     fx, fy, cx, cy = (float(v) for v in k)
     rot = pose[:3, :3].astype(np.float64)
@@ -73,14 +83,25 @@ def render_frame(world: World, style: DomainStyle, k: np.ndarray, hw: tuple[int,
     if d_cam is None:
         d_cam = camera_rays(k, hw)
     d = d_cam @ rot.T                                   # world directions, z-depth parameter
-    d_safe = np.where(np.abs(d) < 1e-12, 1e-12, d)
-    inv_d = (1.0 / d_safe).astype(np.float32)          # float32 halves the slab tests' traffic
 
     zbuf = np.full((h, w), np.inf)
     prim = np.full((h, w), -2, np.int64)                # -2 sky, -1 ground, >= 0 primitive
     axis = np.zeros((h, w), np.int8)
+    _hit_ground(d, centre, zbuf, prim, axis)
+    nb = len(world.box_lo)
+    shift = world.vel * frame                           # [P, 3]
+    if nb:
+        _hit_boxes(world, shift, d, rot, centre, (fx, fy, cx, cy), hw, zbuf, prim, axis)
+    if len(world.sph_r):
+        _hit_spheres(world, shift, d, rot, centre, (fx, fy, cx, cy), hw, zbuf, prim)
+    return shade(world, style, d, zbuf, prim, axis, centre, shift, nb, seed)
 
-    # Ground plane Y = 0.
+
+# The _hit_* steps write the nearest hit so far into zbuf (z-depth), prim (what was hit) and axis
+# (the box face's normal axis), all [H, W], in place.
+
+def _hit_ground(d, centre, zbuf, prim, axis):
+    """The ground plane Y = 0 (up to FAR)."""
     with np.errstate(divide="ignore", invalid="ignore"):
         tg = -centre[1] / d[..., 1]
     ground = (d[..., 1] > 1e-9) & (tg < FAR)
@@ -88,57 +109,59 @@ def render_frame(world: World, style: DomainStyle, k: np.ndarray, hw: tuple[int,
     prim[ground] = -1
     axis[ground] = 1
 
+
+def _hit_boxes(world, shift, d, rot, centre, k, hw, zbuf, prim, axis):
+    """The boxes near the camera, nearest first, by slab tests inside their screen rectangles."""
+    d_safe = np.where(np.abs(d) < 1e-12, 1e-12, d)
+    inv_d = (1.0 / d_safe).astype(np.float32)          # float32 halves the slab tests' traffic
     nb = len(world.box_lo)
-    shift = world.vel * frame                           # [P, 3]
-    if nb:
-        lo = world.box_lo + shift[:nb]
-        hi = world.box_hi + shift[:nb]
-        near = (hi[:, 2] > centre[2] - 40.0) & (lo[:, 2] < centre[2] + FAR + 10.0)
-        ids = np.nonzero(near)[0]
-        u0, u1, v0, v1, zmin = _screen_rects(lo[ids], hi[ids], rot, centre, (fx, fy, cx, cy), hw)
-        order = np.argsort(zmin)
-        rel = np.stack([lo[ids] - centre, hi[ids] - centre], 1).astype(np.float32)  # [n, 2, 3]
-        for j in order:
-            if u1[j] < 0:
-                continue
-            sl = (slice(v0[j], v1[j] + 1), slice(u0[j], u1[j] + 1))
-            zb = zbuf[sl]
-            t = rel[j][:, None, None, :] * inv_d[sl][None]             # [2, h, w, 3]
-            tn = np.minimum(t[0], t[1])
-            tf = np.maximum(t[0], t[1])
-            tmin = tn.max(-1)
-            hit = (tf.min(-1) >= tmin) & (tmin > _NEAR) & (tmin < zb)
-            if not hit.any():
-                continue
-            zb[hit] = tmin[hit]
-            prim[sl][hit] = ids[j]
-            axis[sl][hit] = tn.argmax(-1)[hit]
+    lo = world.box_lo + shift[:nb]
+    hi = world.box_hi + shift[:nb]
+    near = (hi[:, 2] > centre[2] - 40.0) & (lo[:, 2] < centre[2] + FAR + 10.0)
+    ids = np.nonzero(near)[0]
+    u0, u1, v0, v1, zmin = _screen_rects(lo[ids], hi[ids], rot, centre, k, hw)
+    order = np.argsort(zmin)
+    rel = np.stack([lo[ids] - centre, hi[ids] - centre], 1).astype(np.float32)  # [n, 2, 3]
+    for j in order:
+        if u1[j] < 0:
+            continue
+        sl = (slice(v0[j], v1[j] + 1), slice(u0[j], u1[j] + 1))
+        zb = zbuf[sl]
+        t = rel[j][:, None, None, :] * inv_d[sl][None]             # [2, h, w, 3]
+        tn = np.minimum(t[0], t[1])
+        tf = np.maximum(t[0], t[1])
+        tmin = tn.max(-1)
+        hit = (tf.min(-1) >= tmin) & (tmin > _NEAR) & (tmin < zb)
+        if not hit.any():
+            continue
+        zb[hit] = tmin[hit]
+        prim[sl][hit] = ids[j]
+        axis[sl][hit] = tn.argmax(-1)[hit]
 
-    ns = len(world.sph_r)
-    if ns:
-        c = world.sph_c + shift[nb:]
-        r = world.sph_r
-        near = (c[:, 2] + r > centre[2] - 40.0) & (c[:, 2] - r < centre[2] + FAR + 10.0)
-        ids = np.nonzero(near)[0]
-        rr = r[ids][:, None]
-        u0, u1, v0, v1, zmin = _screen_rects(c[ids] - rr, c[ids] + rr, rot, centre,
-                                             (fx, fy, cx, cy), hw)
-        for j in np.argsort(zmin):
-            if u1[j] < 0:
-                continue
-            sl = (slice(v0[j], v1[j] + 1), slice(u0[j], u1[j] + 1))
-            dd = d[sl]
-            oc = centre - c[ids[j]]
-            a = (dd * dd).sum(-1)
-            bq = dd @ oc
-            disc = bq * bq - a * (oc @ oc - r[ids[j]] ** 2)
-            with np.errstate(invalid="ignore"):
-                t = (-bq - np.sqrt(disc)) / a
-            zb = zbuf[sl]
-            hit = (disc >= 0) & (t > _NEAR) & (t < zb)
-            if not hit.any():
-                continue
-            zb[hit] = t[hit]
-            prim[sl][hit] = nb + ids[j]
 
-    return shade(world, style, d, zbuf, prim, axis, centre, shift, nb, seed)
+def _hit_spheres(world, shift, d, rot, centre, k, hw, zbuf, prim):
+    """The spheres near the camera, nearest first, inside their bounding boxes' rectangles."""
+    nb = len(world.box_lo)
+    c = world.sph_c + shift[nb:]
+    r = world.sph_r
+    near = (c[:, 2] + r > centre[2] - 40.0) & (c[:, 2] - r < centre[2] + FAR + 10.0)
+    ids = np.nonzero(near)[0]
+    rr = r[ids][:, None]
+    u0, u1, v0, v1, zmin = _screen_rects(c[ids] - rr, c[ids] + rr, rot, centre, k, hw)
+    for j in np.argsort(zmin):
+        if u1[j] < 0:
+            continue
+        sl = (slice(v0[j], v1[j] + 1), slice(u0[j], u1[j] + 1))
+        dd = d[sl]
+        oc = centre - c[ids[j]]
+        a = (dd * dd).sum(-1)
+        bq = dd @ oc
+        disc = bq * bq - a * (oc @ oc - r[ids[j]] ** 2)
+        with np.errstate(invalid="ignore"):
+            t = (-bq - np.sqrt(disc)) / a
+        zb = zbuf[sl]
+        hit = (disc >= 0) & (t > _NEAR) & (t < zb)
+        if not hit.any():
+            continue
+        zb[hit] = t[hit]
+        prim[sl][hit] = nb + ids[j]

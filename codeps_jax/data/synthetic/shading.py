@@ -13,9 +13,15 @@ from codeps_jax.data.synthetic.styles import DomainStyle
 from codeps_jax.data.synthetic.world import World
 
 
-def shade(world, style, d, zbuf, prim, axis, centre, shift, nb, seed):
+def shade(world: World, style: DomainStyle, d, zbuf, prim, axis, centre, shift, nb: int,
+          seed: int) -> dict:
     """Colours the hit points (flat float32 arrays over all pixels; np.where, not masks).
 
+    Args:
+      d: world ray directions float64 [H, W, 3] with z-depth as the ray parameter; zbuf, prim,
+        axis: [H, W] nearest hit's z-depth, what it hit (-2 sky, -1 ground, >= 0 primitive) and
+        the normal axis of a box face; centre: camera centre [3]; shift: [P, 3] the primitives'
+        displacement at this frame; nb: number of boxes; seed: the texture noise's seed.
     Returns the frame's dict with rgb float32 [H, W, 3] in [0, 1] (after the tone curve, before
     quantisation: `Scene.render` averages the rays of a supersampled pixel first).
     """
@@ -28,11 +34,34 @@ def shade(world, style, d, zbuf, prim, axis, centre, shift, nb, seed):
     hitm = ~sky
     isp = prim >= 0
     pid = np.where(isp, prim, 0)
-    rw = style.road_half_width
     depth = np.where(hitm, zb, 0.0)
     p = centre + d * depth[:, None]                   # world hit points (float64 geometry)
+    semantic, instance, moving, pat, param, colour, offset = _surface(world, style, p, prim, isp,
+                                                                      pid, shift)
+    cls_m = semantic.astype(np.int64)
+    normal = _normals(world, d, axis, p, prim, isp, shift, nb)
+    # Texture coordinates fixed to the world, or to the object for moving things.
+    ptex = (p - offset).astype(f32)
+    albedo = _albedo(style, ptex, normal, cls_m, prim, isp, pat, param, colour, seed)
+    # The sun's direction and the rays' lengths, for the light and the sky.
+    el, az = np.deg2rad(style.sun_elevation), np.deg2rad(style.sun_azimuth)
+    sun_dir = np.array([np.cos(el) * np.sin(az), -np.sin(el), np.cos(el) * np.cos(az)], f32)
+    d32 = d.astype(f32)
+    ray_len = np.sqrt((d32 * d32).sum(-1))
+    img = _lighting(style, albedo, normal, depth, ray_len, sun_dir)
+    if sky.any():
+        img[sky] = _sky_colour(style, d32[sky] / ray_len[sky][:, None], sun_dir)
+    img = _tone_curve(style, img)
+    return dict(rgb=img.reshape(h, w, 3), depth=depth.astype(np.float32).reshape(h, w),
+                semantic=semantic.reshape(h, w), instance=instance.reshape(h, w),
+                moving=moving.reshape(h, w))
 
-    # Semantics and instances.
+
+def _surface(world, style, p, prim, isp, pid, shift):
+    """Semantics, instances, the moving mask and the hit primitive's pattern, pattern parameters,
+    colour and displacement (flat over the pixels)."""
+    f32 = np.float32
+    rw = style.road_half_width
     ax_abs = np.abs(p[:, 0])
     ground_cls = np.where(ax_abs < rw, CLASS_ID["road"],
                           np.where(ax_abs < rw + style.sidewalk_width, CLASS_ID["sidewalk"],
@@ -55,9 +84,12 @@ def shade(world, style, d, zbuf, prim, axis, centre, shift, nb, seed):
         colour = np.zeros((prim.size, 3), f32)
         offset = 0.0
     semantic = semantic.astype(np.uint8)
-    cls_m = semantic.astype(np.int64)
+    return semantic, instance, moving, pat, param, colour, offset
 
-    # Normals: boxes from the slab axis, spheres radial, ground up.
+
+def _normals(world, d, axis, p, prim, isp, shift, nb):
+    """float32 [M, 3]: boxes from the slab axis, spheres radial, ground up."""
+    f32 = np.float32
     ax = axis.ravel().astype(np.int64)
     d_ax = np.take_along_axis(d, ax[:, None], 1)[:, 0]
     normal = np.zeros((prim.size, 3), f32)
@@ -67,9 +99,13 @@ def shade(world, style, d, zbuf, prim, axis, centre, shift, nb, seed):
         j = prim[issph] - nb
         c = world.sph_c[j] + shift[nb:][j]
         normal[issph] = (p[issph] - c) / world.sph_r[j][:, None]
+    return normal
 
-    # Texture coordinates fixed to the world, or to the object for moving things.
-    ptex = (p - offset).astype(f32)
+
+def _albedo(style, ptex, normal, cls_m, prim, isp, pat, param, colour, seed):
+    """float32 [M, 3] in [0, 1]: class or primitive colour, noise texture, painted details."""
+    f32 = np.float32
+    rw = style.road_half_width
     base = np.asarray([ALBEDO[nm] for nm in CLASS_NAMES], f32)
     albedo = np.where(isp[:, None], colour, base[cls_m])
     freq = NOISE_FREQ[cls_m] * f32(style.texture_scale)
@@ -123,34 +159,37 @@ def shade(world, style, d, zbuf, prim, axis, centre, shift, nb, seed):
     # Fences: vertical slats.
     albedo = np.where(((pat == FENCE) & (np.mod(z, 0.18) < 0.07))[:, None], albedo * 0.55, albedo)
     albedo = np.clip(albedo * np.asarray(style.palette_shift, f32), 0.0, 1.0)
+    return albedo
 
-    # Lambertian sun + hemisphere ambient, then distance haze.
-    el, az = np.deg2rad(style.sun_elevation), np.deg2rad(style.sun_azimuth)
-    sun_dir = np.array([np.cos(el) * np.sin(az), -np.sin(el), np.cos(el) * np.cos(az)], f32)
+
+def _lighting(style, albedo, normal, depth, ray_len, sun_dir):
+    """Lambertian sun + hemisphere ambient, then distance haze."""
+    f32 = np.float32
     lam = np.clip(normal @ sun_dir, 0.0, None)[:, None]
     up = np.clip(-normal[:, 1], -1.0, 1.0)[:, None]
     ambient = np.asarray(style.ambient, f32) * (0.75 + 0.25 * up)
     radiance = albedo * (ambient + np.asarray(style.sun, f32) * lam)
-    d32 = d.astype(f32)
-    ray_len = np.sqrt((d32 * d32).sum(-1))
     fog = np.exp(-(depth.astype(f32) * ray_len) / f32(style.fog_distance))[:, None]
     radiance = radiance * fog + np.asarray(style.haze, f32) * (1.0 - fog)
+    return radiance
 
-    # Sky: a gradient in world elevation of the ray (+ sun glow), the same in every frame.
-    img = radiance
-    if sky.any():
-        dn = d32[sky] / ray_len[sky][:, None]
-        tsky = np.clip(np.clip(-dn[:, 1], 0.0, 1.0) * 2.5, 0.0, 1.0)[:, None] ** 0.7
-        sky_rgb = (np.asarray(style.sky_horizon, f32) * (1 - tsky) +
-                   np.asarray(style.sky_zenith, f32) * tsky)
-        glow = np.clip(dn @ sun_dir, 0.0, 1.0) ** 16
-        img[sky] = sky_rgb + np.asarray(style.sun, f32) * (glow[:, None] * 0.6)
 
-    # Tone curve: exposure, saturation, gamma.
+def _sky_colour(style, dn, sun_dir):
+    """A gradient in world elevation of the unit rays dn [M, 3] (+ sun glow), the same in every
+    frame."""
+    f32 = np.float32
+    tsky = np.clip(np.clip(-dn[:, 1], 0.0, 1.0) * 2.5, 0.0, 1.0)[:, None] ** 0.7
+    sky_rgb = (np.asarray(style.sky_horizon, f32) * (1 - tsky) +
+               np.asarray(style.sky_zenith, f32) * tsky)
+    glow = np.clip(dn @ sun_dir, 0.0, 1.0) ** 16
+    return sky_rgb + np.asarray(style.sun, f32) * (glow[:, None] * 0.6)
+
+
+def _tone_curve(style, img):
+    """The camera's exposure, saturation and gamma."""
+    f32 = np.float32
     img = img * f32(style.exposure)
     grey = img.mean(-1, keepdims=True)
     img = grey + (img - grey) * f32(style.saturation)
     img = np.clip(img, 0.0, 1.0) ** f32(style.gamma)
-    return dict(rgb=img.reshape(h, w, 3), depth=depth.astype(np.float32).reshape(h, w),
-                semantic=semantic.reshape(h, w), instance=instance.reshape(h, w),
-                moving=moving.reshape(h, w))
+    return img

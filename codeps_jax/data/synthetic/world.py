@@ -167,78 +167,99 @@ def _spaced(zs: np.ndarray, gap: float) -> np.ndarray:
 def generate_world(style: DomainStyle, z0: float, z1: float, rng: np.random.Generator) -> World:
     """Places everything along the road between z0 and z1 (metres)."""
     b = _Builder(rng)
+    for side in (-1.0, 1.0):
+        _add_facades(b, style, side, z0, z1)
+        _add_roadside(b, style, side, z0, z1)
+    _add_traffic(b, style, z0, z1)
+    return b.build()
+
+
+def _add_facades(b: _Builder, style: DomainStyle, side: float, z0: float, z1: float):
+    """The buildings on one side of the road (side -1: left, +1: right) between z0 and z1."""
+    rng = b.rng
+    kerb = style.road_half_width + style.sidewalk_width
+    # Facades: consecutive slots, each a building or a gap with greenery behind.
+    z = z0
+    while z < z1:
+        width = rng.uniform(7.0, 22.0)
+        if rng.random() < style.building_prob:
+            setback = rng.uniform(*style.building_setback)
+            depth = rng.uniform(8.0, 16.0)
+            height = rng.uniform(*style.building_height)
+            near = kerb + setback
+            x0, x1 = sorted((side * near, side * (near + depth)))
+            colour = _vary(rng, _BUILDING_COLOURS[rng.integers(len(_BUILDING_COLOURS))])
+            pitch = rng.uniform(2.2, 3.4)
+            floor = rng.uniform(2.8, 3.5)
+            b.box("building", (x0, -height, z), (x1, 0.0, z + width), colour,
+                  pattern=FACADE, param=(pitch, floor))
+        z += width + (rng.uniform(2.0, 6.0) if rng.random() < 0.25 else rng.uniform(0, 0.3))
+
+
+def _add_roadside(b: _Builder, style: DomainStyle, side: float, z0: float, z1: float):
+    """Poles and signs, trees, hedges, fences, people, bikes and parked cars on one side."""
+    rng = b.rng
     rw, sw = style.road_half_width, style.sidewalk_width
     kerb = rw + sw
     open_land = style.building_setback[0]      # metres of verge between the kerb and the facades
-    for side in (-1.0, 1.0):
-        # Facades: consecutive slots, each a building or a gap with greenery behind.
-        z = z0
-        while z < z1:
-            width = rng.uniform(7.0, 22.0)
-            if rng.random() < style.building_prob:
-                setback = rng.uniform(*style.building_setback)
-                depth = rng.uniform(8.0, 16.0)
-                height = rng.uniform(*style.building_height)
-                near = kerb + setback
-                x0, x1 = sorted((side * near, side * (near + depth)))
-                colour = _vary(rng, _BUILDING_COLOURS[rng.integers(len(_BUILDING_COLOURS))])
-                pitch = rng.uniform(2.2, 3.4)
-                floor = rng.uniform(2.8, 3.5)
-                b.box("building", (x0, -height, z), (x1, 0.0, z + width), colour,
-                      pattern=FACADE, param=(pitch, floor))
-            z += width + (rng.uniform(2.0, 6.0) if rng.random() < 0.25 else rng.uniform(0, 0.3))
-        # Street furniture and greenery, placed per metre by Poisson rates.
-        for kind, rate in (("pole", 0.045), ("tree", style.tree_rate),
-                           ("hedge", style.hedge_rate), ("fence", style.fence_rate),
-                           ("person", style.person_rate), ("bike", style.cyclist_rate * 0.5),
-                           ("parked", style.parked_rate)):
-            count = rng.poisson(rate * (z1 - z0))
-            zs = np.sort(rng.uniform(z0, z1, count))
-            if kind in ("parked", "bike", "person"):
-                zs = _spaced(zs, {"parked": 5.6, "bike": 2.0, "person": 0.8}[kind])
-            for zz in zs:
-                if kind == "pole":
-                    x = side * (rw + 0.4)
-                    h = rng.uniform(3.5, 6.0)
-                    b.box("pole", (x - 0.08, -h, zz - 0.08), (x + 0.08, 0.0, zz + 0.08),
-                          _vary(rng, ALBEDO["pole"]))
-                    if rng.random() < 0.8:
-                        s = rng.uniform(0.5, 0.8)
-                        y = -rng.uniform(2.1, min(h, 3.0))
-                        b.box("traffic_sign", (x - s / 2, y - s, zz - 0.13),
-                              (x + s / 2, y, zz - 0.09),
-                              _SIGN_COLOURS[rng.integers(len(_SIGN_COLOURS))])
-                elif kind == "tree":
-                    if open_land > 2.0:       # suburb: trees on the verge between kerb and houses
-                        x = side * (kerb + rng.uniform(0.8, open_land - 0.5))
-                    else:                     # city: street trees on the sidewalk
-                        x = side * (rw + sw * 0.65)
-                    _add_tree(b, x, zz, 1.0 if open_land > 2.0 else 0.8)
-                elif kind == "hedge":
-                    if open_land < 2.5:
-                        continue
-                    x = side * (kerb + rng.uniform(0.5, min(5.0, open_land - 1.5)))
-                    length, h = rng.uniform(3.0, 12.0), rng.uniform(0.8, 2.2)
-                    x0, x1 = sorted((x, x + side * rng.uniform(0.8, 1.6)))
-                    b.box("vegetation", (x0, -h, zz), (x1, 0.0, zz + length),
-                          _vary(rng, ALBEDO["vegetation"], 0.3), pattern=LEAVES)
-                elif kind == "fence":
-                    x = side * (kerb + 0.3)
-                    length = rng.uniform(5.0, 25.0)
-                    x0, x1 = sorted((x, x + side * 0.06))
-                    b.box("fence", (x0, -rng.uniform(1.0, 1.6), zz), (x1, 0.0, zz + length),
-                          _vary(rng, ALBEDO["fence"], 0.2), pattern=FENCE)
-                elif kind == "person":
-                    x = side * (rw + rng.uniform(0.7, max(sw - 0.3, 0.8)))
-                    speed = rng.choice([0.0, rng.uniform(0.08, 0.16)]) * rng.choice([-1, 1])
-                    _add_person(b, x, zz, float(speed))
-                elif kind == "bike":
-                    x = side * (rw + rng.uniform(0.5, max(sw - 0.3, 0.6)))
-                    _add_cyclist(b, x, zz, 0.0, with_rider=False)
-                elif kind == "parked":
-                    x = side * (rw - 1.05)
-                    _add_car(b, x, zz, heading=int(side), speed=0.0,
-                             truck=rng.random() < style.truck_fraction * 0.3)
+    # Street furniture and greenery, placed per metre by Poisson rates.
+    for kind, rate in (("pole", 0.045), ("tree", style.tree_rate),
+                       ("hedge", style.hedge_rate), ("fence", style.fence_rate),
+                       ("person", style.person_rate), ("bike", style.cyclist_rate * 0.5),
+                       ("parked", style.parked_rate)):
+        count = rng.poisson(rate * (z1 - z0))
+        zs = np.sort(rng.uniform(z0, z1, count))
+        if kind in ("parked", "bike", "person"):
+            zs = _spaced(zs, {"parked": 5.6, "bike": 2.0, "person": 0.8}[kind])
+        for zz in zs:
+            if kind == "pole":
+                x = side * (rw + 0.4)
+                h = rng.uniform(3.5, 6.0)
+                b.box("pole", (x - 0.08, -h, zz - 0.08), (x + 0.08, 0.0, zz + 0.08),
+                      _vary(rng, ALBEDO["pole"]))
+                if rng.random() < 0.8:
+                    s = rng.uniform(0.5, 0.8)
+                    y = -rng.uniform(2.1, min(h, 3.0))
+                    b.box("traffic_sign", (x - s / 2, y - s, zz - 0.13),
+                          (x + s / 2, y, zz - 0.09),
+                          _SIGN_COLOURS[rng.integers(len(_SIGN_COLOURS))])
+            elif kind == "tree":
+                if open_land > 2.0:       # suburb: trees on the verge between kerb and houses
+                    x = side * (kerb + rng.uniform(0.8, open_land - 0.5))
+                else:                     # city: street trees on the sidewalk
+                    x = side * (rw + sw * 0.65)
+                _add_tree(b, x, zz, 1.0 if open_land > 2.0 else 0.8)
+            elif kind == "hedge":
+                if open_land < 2.5:
+                    continue
+                x = side * (kerb + rng.uniform(0.5, min(5.0, open_land - 1.5)))
+                length, h = rng.uniform(3.0, 12.0), rng.uniform(0.8, 2.2)
+                x0, x1 = sorted((x, x + side * rng.uniform(0.8, 1.6)))
+                b.box("vegetation", (x0, -h, zz), (x1, 0.0, zz + length),
+                      _vary(rng, ALBEDO["vegetation"], 0.3), pattern=LEAVES)
+            elif kind == "fence":
+                x = side * (kerb + 0.3)
+                length = rng.uniform(5.0, 25.0)
+                x0, x1 = sorted((x, x + side * 0.06))
+                b.box("fence", (x0, -rng.uniform(1.0, 1.6), zz), (x1, 0.0, zz + length),
+                      _vary(rng, ALBEDO["fence"], 0.2), pattern=FENCE)
+            elif kind == "person":
+                x = side * (rw + rng.uniform(0.7, max(sw - 0.3, 0.8)))
+                speed = rng.choice([0.0, rng.uniform(0.08, 0.16)]) * rng.choice([-1, 1])
+                _add_person(b, x, zz, float(speed))
+            elif kind == "bike":
+                x = side * (rw + rng.uniform(0.5, max(sw - 0.3, 0.6)))
+                _add_cyclist(b, x, zz, 0.0, with_rider=False)
+            elif kind == "parked":
+                x = side * (rw - 1.05)
+                _add_car(b, x, zz, heading=int(side), speed=0.0,
+                         truck=rng.random() < style.truck_fraction * 0.3)
+
+
+def _add_traffic(b: _Builder, style: DomainStyle, z0: float, z1: float):
+    """The moving vehicles and cyclists of the whole road."""
+    rng = b.rng
+    rw = style.road_half_width
     # Moving traffic, one speed per lane so that vehicles never drive through each other:
     # the oncoming lane (-Z), lead traffic in our lane that starts ahead of the camera and is
     # faster than it (+Z), and cyclists between the oncoming lane and the parked cars.
@@ -256,4 +277,3 @@ def generate_world(style: DomainStyle, z0: float, z1: float, rng: np.random.Gene
     for zz in _spaced(np.sort(rng.uniform(z0, z1, rng.poisson(style.cyclist_rate * (z1 - z0)))),
                       3.0):
         _add_cyclist(b, -(rw - 2.3), zz, -bikes, with_rider=True)
-    return b.build()
