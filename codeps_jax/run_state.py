@@ -1,22 +1,22 @@
-"""Checkpoints of a whole online run: train state (orbax) plus host state (buffers, RNGs, metrics).
+"""Checkpoints of a whole online run: train state plus host state (buffers, RNGs, metrics), kept by
+`orbax.checkpoint.CheckpointManager`.
 
-Layout under `<out>/checkpoints/`:
-  frame_000050/            one complete checkpoint (the frame count in its name)
-    state/                 the TrainState, written by orbax
-    host.npz               numpy arrays of the host state (buffer frames, similarity matrix, ...)
-    host.json              the rest of the host state (positions, RNG states, accumulators, curve)
-    COMPLETE               written last: a directory without it is an interrupted save
-A save goes to a temporary sibling directory first and is renamed into place, so a kill or a full
-disk during a save leaves the previous checkpoint untouched. The newest `keep` complete
-checkpoints are kept.
+Layout under `<out>/checkpoints/` (one orbax step per checkpoint, the step is the frame count):
+  frame_000050/            one complete checkpoint
+    state/                 the TrainState (orbax StandardSave)
+    host/metadata          the host state as JSON, numpy arrays replaced by references (JsonSave)
+    arrays/host.npz        those numpy arrays (buffer frames, similarity matrix, ...), exact dtypes
+    _CHECKPOINT_METADATA   orbax's bookkeeping
+Orbax writes a save to `frame_000050.orbax-checkpoint-tmp*` and renames it into place once every
+item is written, so a kill or a full disk during a save leaves the previous checkpoints untouched;
+such leftovers are ignored and removed by the next save. Saves are synchronous: when `save_run`
+returns, the checkpoint is complete on disk. The newest `keep` checkpoints are kept.
 """
 
 from __future__ import annotations
 
-import json
+import dataclasses
 import logging
-import os
-import shutil
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +27,32 @@ import orbax.checkpoint as ocp
 from codeps_jax.errors import CheckpointError
 
 log = logging.getLogger(__name__)
-_PREFIX = "frame_"
+_NAMES = ocp.step.standard_name_format(step_prefix="frame", step_format_fixed_length=6)
+_ITEMS = ("state", "host", "arrays")
+
+
+class _NpzHandler(ocp.CheckpointHandler):
+    """Stores a flat dict of numpy arrays as one .npz (orbax's array handlers reject empty arrays)."""
+
+    def save(self, directory, args: _NpzSave):
+        with open(Path(directory) / "host.npz", "wb") as f:
+            np.savez(f, **args.arrays)
+
+    def restore(self, directory, args: _NpzRestore | None = None) -> dict[str, np.ndarray]:
+        with np.load(Path(directory) / "host.npz") as z:
+            return {k: z[k] for k in z.files}
+
+
+@ocp.args.register_with_handler(_NpzHandler, for_save=True)
+@dataclasses.dataclass
+class _NpzSave(ocp.args.CheckpointArgs):
+    arrays: dict[str, np.ndarray]
+
+
+@ocp.args.register_with_handler(_NpzHandler, for_restore=True)
+@dataclasses.dataclass
+class _NpzRestore(ocp.args.CheckpointArgs):
+    pass
 
 
 def _split_arrays(tree: Any, arrays: dict, path: str = "") -> Any:
@@ -54,68 +79,84 @@ def _join_arrays(tree: Any, arrays: Any) -> Any:
     return tree
 
 
+def _manager(root: Path, keep: int | None = None, *, write: bool = False) -> ocp.CheckpointManager:
+    """Synchronous saves (complete on return); a writer first removes leftover temporary dirs."""
+    options = ocp.CheckpointManagerOptions(
+        max_to_keep=keep, step_name_format=_NAMES, enable_async_checkpointing=False,
+        create=write, cleanup_tmp_directories=write)
+    return ocp.CheckpointManager(root.absolute(), options=options, item_names=_ITEMS)
+
+
+def _step_path(root: Path, step: int) -> Path:
+    return root / _NAMES.build_name(step)
+
+
 def list_checkpoints(root: Path) -> list[tuple[int, Path]]:
     """Complete checkpoints under `root`, oldest first, as (frame, path)."""
     if not root.is_dir():
         return []
-    found = []
-    for p in root.iterdir():
-        if p.name.startswith(_PREFIX) and (p / "COMPLETE").is_file():
-            try:
-                found.append((int(p.name[len(_PREFIX):]), p))
-            except ValueError:
-                continue
-    return sorted(found)
+    mgr = _manager(root)
+    try:
+        return [(step, _step_path(root, step)) for step in sorted(mgr.all_steps())]
+    finally:
+        mgr.close()
 
 
 def save_run(root: Path, frame: int, train_state: Any, host_state: dict, *, keep: int = 2) -> Path:
-    """Writes one complete checkpoint atomically and prunes old ones; returns its path.
+    """Writes one complete checkpoint (step `frame`) and prunes old ones; returns its path.
 
-    If the save fails (disk full, ...) the partial directory is removed, the previous checkpoints
-    stay intact, and the error is re-raised as CheckpointError.
+    Saving a frame that already has a checkpoint replaces it (the older checkpoints stay while the
+    new one is written). If the save fails (disk full, ...) orbax's temporary directory is left to
+    be removed by the next save, the previous checkpoints stay intact, and the error is re-raised
+    as CheckpointError.
     """
-    root.mkdir(parents=True, exist_ok=True)
-    final = root / f"{_PREFIX}{frame:06d}"
-    tmp = root / f".tmp_{_PREFIX}{frame:06d}_{os.getpid()}"
+    final = _step_path(root, frame)
+    arrays: dict[str, np.ndarray] = {}
+    meta = _split_arrays(host_state, arrays)
     try:
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        tmp.mkdir()
-        ckptr = ocp.StandardCheckpointer()
-        ckptr.save((tmp / "state").absolute(), jax.device_get(train_state))
-        ckptr.wait_until_finished()
-        arrays: dict[str, np.ndarray] = {}
-        meta = _split_arrays(host_state, arrays)
-        with open(tmp / "host.npz", "wb") as f:
-            np.savez(f, **{k.replace("/", "|"): v for k, v in arrays.items()})
-        (tmp / "host.json").write_text(json.dumps(meta))
-        (tmp / "COMPLETE").write_text(str(frame))
-        if final.exists():
-            shutil.rmtree(final)
-        os.replace(tmp, final)
+        mgr = _manager(root, keep, write=True)
     except OSError as e:
-        shutil.rmtree(tmp, ignore_errors=True)
+        raise CheckpointError(f"could not save the checkpoint {final} ({e}); "
+                              "the previous checkpoint is kept") from e
+    try:
+        if frame in mgr.all_steps():
+            mgr.delete(frame)
+        mgr.save(frame, force=True, args=ocp.args.Composite(
+            state=ocp.args.StandardSave(jax.device_get(train_state)),
+            host=ocp.args.JsonSave(meta),
+            arrays=_NpzSave({k.replace("/", "|"): v for k, v in arrays.items()})))
+        mgr.wait_until_finished()
+    except (OSError, ValueError) as e:
         raise CheckpointError(
             f"could not save the checkpoint {final} ({e}); the previous checkpoint is kept") from e
-    for _, old in list_checkpoints(root)[:-keep]:
-        shutil.rmtree(old, ignore_errors=True)
+    finally:
+        mgr.close()
     return final
 
 
 def load_run(path: Path, abstract_train_state: Any) -> tuple[Any, dict]:
-    """Restores (train state, host state) from one checkpoint directory."""
-    if not (path / "COMPLETE").is_file():
-        raise CheckpointError(f"checkpoint {path} is incomplete (no COMPLETE marker)")
+    """Restores (train state, host state) from one checkpoint directory (`list_checkpoints` path)."""
+    root = path.parent
     try:
-        target = jax.tree.map(
-            lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), abstract_train_state)
-        state = ocp.StandardCheckpointer().restore((path / "state").absolute(), target)
-        with np.load(path / "host.npz") as z:
-            arrays = {k.replace("|", "/"): z[k] for k in z.files}
-        meta = json.loads((path / "host.json").read_text())
+        step = ocp.step.step_from_checkpoint_name(path.name)
+    except ValueError:
+        raise CheckpointError(f"{path} is not a checkpoint directory (expected a name like "
+                              f"{_NAMES.build_name(50)})") from None
+    if path.name != _step_path(root, step).name or step not in dict(list_checkpoints(root)):
+        raise CheckpointError(f"checkpoint {path} is incomplete (an interrupted save) or missing")
+    target = jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), abstract_train_state)
+    mgr = _manager(root)
+    try:
+        restored = mgr.restore(step, args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(target), host=ocp.args.JsonRestore(),
+            arrays=_NpzRestore()))
     except (OSError, ValueError, KeyError) as e:
         raise CheckpointError(f"checkpoint {path} cannot be read: {e}") from e
-    return state, _join_arrays(meta, arrays)
+    finally:
+        mgr.close()
+    arrays = {k.replace("|", "/"): v for k, v in restored["arrays"].items()}
+    return restored["state"], _join_arrays(restored["host"], arrays)
 
 
 def latest_run(root: Path) -> Path | None:
