@@ -545,10 +545,11 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
                                             buf=len(target_buffer))
                     curve.append(point)
                     bar.update(1)
-                    if position % config.adapt.checkpoint_every == 0 or position == n_adapt:
+                    # one save per frame: a signal at a scheduled frame reuses that checkpoint
+                    if (position % config.adapt.checkpoint_every == 0 or position == n_adapt
+                            or stop["signal"] is not None):
                         checkpoint(stage_index, position, tag)
                     if stop["signal"] is not None:
-                        checkpoint(stage_index, position, tag)
                         raise _Stop()
             finally:
                 bar.close()
