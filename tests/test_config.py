@@ -9,17 +9,21 @@ from codeps_jax.demo import packaged_config
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIGS = sorted(ROOT.joinpath("configs").rglob("*.yaml"))
+EXPERIMENTS = sorted(ROOT.joinpath("experiments", "configs").glob("*.yaml"))
 
 
 def test_configs_are_shipped():
     names = {p.name for p in CONFIGS}
-    assert {"synthetic_tiny.yaml", "synthetic_demo.yaml", "synthetic_kitti_32.yaml", "cityscapes_pretrain.yaml",
+    assert {"synthetic_tiny.yaml", "synthetic_demo.yaml", "cityscapes_pretrain.yaml",
             "cityscapes_to_kitti360.yaml", "cityscapes_to_semkitti.yaml",
             "cityscapes_kitti360_semkitti.yaml", "only_source.yaml"} <= names
     assert packaged_config("synthetic_demo.yaml").is_file()
+    # the study's configs live in experiments/, not in the package
+    assert {"synthetic_kitti_32.yaml", "ground_truth_mixing.yaml"} <= {p.name for p in EXPERIMENTS}
+    assert not names & {p.name for p in EXPERIMENTS}
 
 
-@pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.stem)
+@pytest.mark.parametrize("path", CONFIGS + EXPERIMENTS, ids=lambda p: p.stem)
 def test_every_config_loads_and_round_trips(path):
     config = load_config(path)
     assert isinstance(config, Config)

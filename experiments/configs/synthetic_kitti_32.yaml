@@ -4,7 +4,7 @@
 # (self-supervised depth from random weights). Sized to finish on a 2-core CPU in minutes:
 # ResNet-18, small images, a short pretraining; the method's settings are the paper's, buffers
 # scaled to the stream. The 32-pixel experiments of docs/synthetic_study.md used it; on it CoDEPS
-# is behind "only source" (`codeps-jax demo --config configs/synthetic_kitti_32.yaml`).
+# is behind "only source" (`codeps-jax demo --config experiments/configs/synthetic_kitti_32.yaml`).
 method: codeps
 seed: 0
 model: {encoder_depth: 18, pose_encoder_depth: 18}

@@ -2,6 +2,6 @@
 # pseudo-labels (the target buffer keeps each frame's labels). An upper bound of what the
 # cross-domain mixing can give on a labelled stream; the gap to CoDEPS is the cost of the
 # pseudo-labels' errors (README, the demo section). Needs a target with semantic labels.
-base: ../cityscapes_to_kitti360.yaml
+base: ../../codeps_jax/configs/cityscapes_to_kitti360.yaml
 method: ground_truth_mixing
 adapt: {mixing: {target_labels: ground_truth}}
