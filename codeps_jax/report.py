@@ -385,27 +385,61 @@ def _fit(array: np.ndarray, hw: tuple[int, int], interpolation: int) -> np.ndarr
     return cv2.resize(array, (hw[1], hw[0]), interpolation=interpolation)
 
 
+def _upscale(tile: np.ndarray, factor: int) -> np.ndarray:
+    """Nearest-neighbour enlargement by an integer factor (each pixel becomes a factor² block)."""
+    return tile if factor == 1 else np.repeat(np.repeat(tile, factor, axis=0), factor, axis=1)
+
+
+def panoptic_legend(class_ids: Sequence[int], width: int) -> np.ndarray:
+    """A white band of colour swatches with the class names of `class_ids`, wrapped to `width`;
+    ids outside our classes (void) are left out.
+
+    Returns:
+      uint8 RGB [rows * 22 + 4, width, 3].
+    """
+    font, scale, box, pad = cv2.FONT_HERSHEY_SIMPLEX, 0.45, 14, 8
+    items, x, row = [], pad, 0
+    for c in sorted(set(int(c) for c in class_ids) & set(range(len(CLASS_NAMES)))):
+        name = CLASS_NAMES[c] + (" (shades: instances)" if c in THING_IDS else "")
+        (tw, _), _ = cv2.getTextSize(name, font, scale, 1)
+        step = box + 4 + tw + 2 * pad
+        if x + step > width and x > pad:
+            x, row = pad, row + 1
+        items.append((c, name, x, row))
+        x += step
+    band = np.full(((row + 1) * 22 + 4, width, 3), 255, np.uint8)
+    for c, name, x0, r in items:
+        y0 = 4 + r * 22
+        band[y0:y0 + box, x0:x0 + box] = _PALETTE[c]
+        cv2.putText(band, name, (x0 + box + 4, y0 + box - 2), font, scale, (0, 0, 0), 1, cv2.LINE_AA)
+    return band
+
+
 def before_after_strip(images: Sequence[np.ndarray], before: Sequence[Mapping[str, np.ndarray]],
-                       after: Sequence[Mapping[str, np.ndarray]]) -> np.ndarray:
-    """Tiles frames with their predictions before and after adaptation, under a row of titles.
+                       after: Sequence[Mapping[str, np.ndarray]], *,
+                       min_tile_width: int = 256) -> np.ndarray:
+    """Tiles frames with their predictions before and after adaptation, under a row of titles and
+    above a legend of the panoptic colours.
 
     Columns: RGB | depth before | depth after | panoptic before | panoptic after. Depth is coloured
     with colorize_depth, panoptic maps with panoptic_overlay over the frame. Predictions of another
     size are resized to the frame (bilinear depth, nearest panoptic); a missing key gives a grey
-    "n/a" tile.
+    "n/a" tile. Small frames are enlarged by the smallest integer factor s (nearest neighbour,
+    after colouring) that makes a tile at least `min_tile_width` pixels wide.
 
     Args:
       images: N uint8 RGB frames [H, W, 3] (a list, or an array [N, H, W, 3]), all one size.
       before, after: N dicts each with "depth" [H', W'] metres and "panoptic" [H', W'] int.
 
     Returns:
-      uint8 RGB [header + N * H, 5 * W, 3].
+      uint8 RGB [header + N * s * H + legend, 5 * s * W, 3].
     """
     if not (len(images) == len(before) == len(after)) or len(images) == 0:
         raise ValueError(f"need as many frames as predictions (>= 1): {len(images)} images, "
                          f"{len(before)} before, {len(after)} after")
     hw = tuple(_check_rgb("images[0]", images[0]).shape[:2])
-    rows = []
+    factor = max(1, -(-min_tile_width // hw[1]))
+    rows, classes = [], set()
     for i, image in enumerate(images):
         image = _check_rgb(f"images[{i}]", image)
         if image.shape[:2] != hw:
@@ -421,13 +455,18 @@ def before_after_strip(images: Sequence[np.ndarray], before: Sequence[Mapping[st
             if preds.get("panoptic") is None:
                 tiles.append(_placeholder(hw))
             else:
-                pan = _check_map("panoptic", preds["panoptic"]).astype(np.int32)
-                tiles.append(panoptic_overlay(image, _fit(pan, hw, cv2.INTER_NEAREST)))
-        rows.append(np.concatenate(tiles, axis=1))
+                pan = _fit(_check_map("panoptic", preds["panoptic"]).astype(np.int32), hw,
+                           cv2.INTER_NEAREST)
+                cls = pan[pan >= 0] // LABEL_DIVISOR
+                classes.update(np.unique(cls[cls < len(PALETTE)]).tolist())
+                tiles.append(panoptic_overlay(image, pan))
+        rows.append(np.concatenate([_upscale(t, factor) for t in tiles], axis=1))
     body = np.concatenate(rows, axis=0)
+    tile_width = factor * hw[1]
     titles = ("RGB", "depth before", "depth after", "panoptic before", "panoptic after")
-    header = _put_header(body.shape[1], max(14, min(24, hw[1] // 8)), titles, hw[1])
-    return np.concatenate([header, body], axis=0)
+    header = _put_header(body.shape[1], max(14, min(24, tile_width // 8)), titles, tile_width)
+    parts = [header, body] + ([panoptic_legend(sorted(classes), body.shape[1])] if classes else [])
+    return np.concatenate(parts, axis=0)
 
 
 def contact_sheet(seq: dict, frames: tuple[int, ...] | None = None) -> np.ndarray:

@@ -177,14 +177,34 @@ def test_before_after_strip_layout():
     depth = np.tile(np.linspace(1, 20, w, dtype=np.float32), (h, 1))
     before = [{"depth": depth, "panoptic": _two_cars()}, {"depth": depth[::2, ::2], "panoptic": None}]
     after = [{"depth": depth * 2, "panoptic": _two_cars()}, {"depth": depth, "panoptic": _two_cars()}]
-    strip = report.before_after_strip(images, before, after)
-    header = strip.shape[0] - 2 * h
+    strip = report.before_after_strip(images, before, after, min_tile_width=w)  # no enlargement
+    legend = report.panoptic_legend(np.unique(_two_cars() // 1000), 5 * w)
+    header = strip.shape[0] - 2 * h - legend.shape[0]
     assert strip.dtype == np.uint8 and strip.shape[1] == 5 * w and header > 0
     np.testing.assert_array_equal(strip[header:header + h, :w], images[0])
     np.testing.assert_array_equal(strip[header:header + h, w:2 * w], report.colorize_depth(depth))
+    np.testing.assert_array_equal(strip[-legend.shape[0]:], legend)
     assert np.any(strip[:header] < 255)  # the titles are drawn
+    # Small frames are enlarged by an integer factor, nearest neighbour: 24 px -> 11 x 24 = 264.
+    big = report.before_after_strip(images, before, after)
+    s = 11
+    assert big.shape[1] == 5 * s * w
+    top = big.shape[0] - 2 * s * h - report.panoptic_legend(np.unique(_two_cars() // 1000),
+                                                              5 * s * w).shape[0]
+    np.testing.assert_array_equal(big[top:top + s * h:s, :s * w:s], images[0])
+    np.testing.assert_array_equal(big[top:top + s * h, s * w:2 * s * w],
+                                  np.repeat(np.repeat(report.colorize_depth(depth), s, 0), s, 1))
     with pytest.raises(ValueError):
         report.before_after_strip(images, before[:1], after)
+
+
+def test_panoptic_legend_shows_each_class_colour_once():
+    legend = report.panoptic_legend([11, 0, 11, 8], 400)
+    assert legend.dtype == np.uint8 and legend.shape[1] == 400
+    for c in (0, 8, 11):  # a swatch of each class colour
+        assert np.all(legend == np.array(PALETTE[c], np.uint8), axis=-1).sum() == 14 * 14, c
+    narrow = report.panoptic_legend([11, 0, 8], 120)  # wraps into more rows
+    assert narrow.shape[0] > legend.shape[0]
 
 
 def test_plot_curve_writes_png(tmp_path):
