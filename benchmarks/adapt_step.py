@@ -79,14 +79,14 @@ def timed(fn, *args, iters=3):
     return compile_s, statistics.median(times)
 
 
-def breakdown(net, variables, batch, settings, iters):
+def breakdown(net, variables, batch, adapt, iters):
     """Medians of the step's parts, each jitted on its own at the step's shapes."""
     p, s = variables["params"], variables["batch_stats"]
     online = steps.to_float(jnp.asarray(batch["online"]))[None]
     target = steps.to_float(jnp.asarray(batch["target"]))
     source = steps.to_float(jnp.asarray(batch["source"]))
     group_t = jnp.concatenate([online, target])
-    m = settings.num_mixed
+    m = adapt.batch.mixed
     group_s = jnp.concatenate([source[:, 1], source[:m, 1]])
     out = {}
 
@@ -119,7 +119,7 @@ def breakdown(net, variables, batch, settings, iters):
         pseudo = jnp.zeros(tgt.shape[:3], jnp.int32)
         return steps._mixed_images(key, source_t=src_u8, source_sem=src_sem, source_k=src_k,
                                    mix_targets=tgt, mix_target_labels=pseudo, target_k=tgt_k,
-                                   settings=settings)
+                                   mixing=adapt.mixing, jitter=adapt.color_jitter)
 
     out["mixing"] = timed(jax.jit(mixing), jax.random.PRNGKey(0), jnp.asarray(batch["source"][:m, 1]),
                           jnp.asarray(batch["source_semantic"][:m]), jnp.asarray(batch["source_k"][:m]),
@@ -149,11 +149,10 @@ def _run(args):
     net = CoDEPSNet(encoder_depth=args.encoder, pose_encoder_depth=18)
     variables = net.init(jax.random.PRNGKey(0), (hs, ws))
     config = Config()
-    settings = steps.AdaptSettings()
     tx = make_optimizer(1e-4)
-    state = create_train_state(variables, tx=tx, trainable=settings.trainable,
+    state = create_train_state(variables, tx=tx, trainable=config.adapt.trainable.modules(),
                                key=jax.random.PRNGKey(1))
-    step = steps.make_adapt_step(net, tx, settings)
+    step = steps.make_adapt_step(net, tx, config.adapt, config.losses, config.eval)
 
     source = SourceBuffer(source_spec((hs, ws)), 8, seed=0)
     for _ in range(8):
@@ -210,7 +209,7 @@ def _run(args):
         # the state's arrays, not `variables`: those were donated to the first step
         current = {"params": state.params, "batch_stats": state.batch_stats}
         result["breakdown"].update(breakdown(net, current, assemble_batch(frame(99), target, source, config),
-                                             settings, iters=3))
+                                             config.adapt, iters=3))
     result["peak_rss_gb"] = peak_rss_gb()
     print(json.dumps(result, indent=1))
     write_json(args.json, result)

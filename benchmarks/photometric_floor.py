@@ -28,6 +28,7 @@ import numpy as np
 
 from codeps_jax import metrics, steps
 from codeps_jax.checkpoint import load_model
+from codeps_jax.config import PhotometricConfig
 from codeps_jax.data import synthetic
 from codeps_jax.errors import UserError
 
@@ -70,12 +71,13 @@ def main(argv=None) -> dict:
     frames = np.stack([seq["rgb"][[t - 1, t, t + 1]] for t in ts]).astype(np.float32) / 255
     gt_depth, gt_T = synthetic.true_geometry(seq, ts)
     k = np.tile(seq["intrinsics"], (len(ts), 1)).astype(np.float32)
-    settings = steps.LossSettings()
+    photometric = PhotometricConfig()
 
     @jax.jit
     def loss(depth, T):
         pe, _ = steps.photometric_and_smoothness(jnp.asarray(frames), depth, 1.0 / depth,
-                                                 jnp.asarray(k), T, jax.random.PRNGKey(0), settings)
+                                                 jnp.asarray(k), T, jax.random.PRNGKey(0),
+                                                 photometric)
         return jnp.mean(pe)
 
     def pe(depth, T) -> float:

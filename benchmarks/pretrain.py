@@ -67,6 +67,7 @@ def measure(count: str, args) -> dict:
     from adapt_step import commit, device_peak_gb, peak_rss_gb
 
     from codeps_jax import steps
+    from codeps_jax.config import LossesConfig, PretrainConfig
     from codeps_jax.models.codeps import CoDEPSNet
     from codeps_jax.models.conv import conv_implementation
     from codeps_jax.state import create_train_state, make_optimizer
@@ -83,7 +84,7 @@ def measure(count: str, args) -> dict:
     variables = net.init(k_init, args.size)
     tx = make_optimizer(1e-4)
     state = create_train_state(variables, tx=tx, trainable=tuple(variables["params"]), key=k_state)
-    step = steps.make_pretrain_step(net, tx, steps.PretrainSettings(), devices)
+    step = steps.make_pretrain_step(net, tx, PretrainConfig(), LossesConfig(), devices)
     state = step.place_state(state)
     host_batch = synthetic_batch(args.batch, args.size, net.num_classes)
 

@@ -43,7 +43,7 @@ from adapt_step import _pair, commit, peak_rss_gb, write_json
 from codeps_jax import steps
 from codeps_jax.buffers import SourceBuffer, TargetBuffer, rare_class_sample
 from codeps_jax.classes import NUM_CLASSES
-from codeps_jax.config import from_dict
+from codeps_jax.config import Config, from_dict
 from codeps_jax.data.sample import Sample
 from codeps_jax.models.codeps import CoDEPSNet
 from codeps_jax.online import assemble_batch, make_target_buffer, source_spec, target_spec
@@ -119,18 +119,20 @@ class AdaptStepTimer:
     def __init__(self, encoder: int, seed: int = 0):
         self.net = CoDEPSNet(encoder_depth=encoder, pose_encoder_depth=18)
         variables = self.net.init(jax.random.PRNGKey(seed), (64, 64))
-        self.settings = steps.AdaptSettings()
+        self.config = Config()
         tx = make_optimizer(1e-4)
-        self.state = create_train_state(variables, tx=tx, trainable=self.settings.trainable,
+        self.state = create_train_state(variables, tx=tx,
+                                        trainable=self.config.adapt.trainable.modules(),
                                         key=jax.random.PRNGKey(seed + 1))
-        self.step = steps.make_adapt_step(self.net, tx, self.settings)
+        self.step = steps.make_adapt_step(self.net, tx, self.config.adapt, self.config.losses,
+                                          self.config.eval)
         self.feature_dim = 2048 if encoder >= 50 else 512
         self.rng = np.random.default_rng(seed)
 
     def batch(self, hw_t: tuple[int, int], hw_s: tuple[int, int], nt: int, ns: int) -> dict:
         """A numpy batch as the online loop assembles it, both buffers holding random frames."""
         (ht, wt), (hs, ws) = hw_t, hw_s
-        mixed = min(self.settings.num_mixed, ns)
+        mixed = min(self.config.adapt.batch.mixed, ns)
         config = from_dict(None, [f"adapt.batch.target_replay={nt}",
                                   f"adapt.batch.source_replay={ns}", f"adapt.batch.mixed={mixed}"])
         rng = self.rng
@@ -159,7 +161,8 @@ class AdaptStepTimer:
             self.state, out = self.step(self.state, batch)
             jax.block_until_ready(out)
             times.append(time.perf_counter() - t)
-        mixed = min(self.settings.num_mixed, ns) if self.settings.mixing != "none" else 0
+        adapt = self.config.adapt
+        mixed = min(adapt.batch.mixed, ns) if adapt.mixing.mode != "none" else 0
         return {"target_size": list(hw_t), "source_size": list(hw_s), "target_replay": nt,
                 "source_replay": ns, "mixed": mixed, "batch_images": 1 + nt + ns + mixed,
                 "median_s": statistics.median(times[1:]), "min_s": min(times[1:]),

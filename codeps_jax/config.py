@@ -146,8 +146,9 @@ class TrainableConfig:
     semantic_head: bool = True
     instance_head: bool = False
 
-    def as_dict(self) -> dict[str, bool]:
-        return dataclasses.asdict(self)
+    def modules(self) -> tuple[str, ...]:
+        """The names of the trained modules, in field order (e.g. ("pose_encoder", ...))."""
+        return tuple(m for m, on in dataclasses.asdict(self).items() if on)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -26,7 +26,7 @@ from codeps_jax import report, steps
 from codeps_jax.checkpoint import architecture_of, save_model
 from codeps_jax.buffers import SourceBuffer, TargetBuffer, effective_capacity, rare_class_sample, random_sample
 from codeps_jax.classes import CLASS_NAMES, IGNORE_LABEL, NUM_CLASSES, THING_IDS
-from codeps_jax.config import Config, DataConfig, StageConfig
+from codeps_jax.config import Config, DataConfig, EvalConfig, StageConfig
 from codeps_jax.data.datasets import open_dataset
 from codeps_jax.data.sample import Sample, resize_sample
 from codeps_jax.errors import BadFrameError, CheckpointError, UserError
@@ -37,59 +37,6 @@ from codeps_jax.run_state import latest_run, load_run, save_run
 from codeps_jax.state import TrainState, create_train_state, make_optimizer
 
 log = logging.getLogger("codeps_jax")
-
-
-# ------------------------------------------------------------------------------------ settings
-
-
-def adapt_settings(config: Config, ema_alpha: float | None = None) -> steps.AdaptSettings:
-    a, l = config.adapt, config.losses
-    trainable = tuple(m for m, on in a.trainable.as_dict().items() if on)
-    return steps.AdaptSettings(
-        trainable=trainable,
-        ema_modules=tuple(a.ema.modules),
-        ema_alpha=a.ema.alpha if ema_alpha is None else ema_alpha,
-        w_depth_recon=a.loss_weights.depth_recon,
-        w_depth_smooth=a.loss_weights.depth_smooth,
-        w_semantic_source=a.loss_weights.semantic_source,
-        w_semantic_mix=a.loss_weights.semantic_mix,
-        num_mixed=a.batch.mixed,
-        mixing=a.mixing.mode,
-        mix_rows=a.mixing.rows,
-        mix_cols=a.mixing.cols,
-        mix_cells=a.mixing.num_cells,
-        mix_confidence=a.mixing.confidence_threshold,
-        mix_histogram_matching=a.mixing.histogram_matching,
-        mix_target_labels=a.mixing.target_labels,
-        mix_exact_cells=a.mixing.exact_cells,
-        mix_ignore_out_of_view=a.mixing.ignore_out_of_view,
-        motion_gate=a.motion_gate.enabled,
-        motion_factor=a.motion_gate.factor,
-        histogram_matching=a.histogram_matching,
-        match_triplets_jointly=a.match_triplets_jointly,
-        jitter=a.color_jitter,
-        loss=loss_settings(config),
-        post=post_settings(config),
-    )
-
-
-def loss_settings(config: Config) -> steps.LossSettings:
-    l = config.losses
-    return steps.LossSettings(
-        num_scales=l.photometric.num_scales,
-        photometric_on_normalized=l.photometric.on_normalized,
-        photometric_downscale=l.photometric.downscale,
-        jittered_targets=l.photometric.jittered_targets,
-        top_k_fraction=l.semantic_loss.top_k,
-        on_probabilities=l.semantic_loss.on_probabilities,
-        instance_weighted=l.instance_loss.weighted,
-    )
-
-
-def post_settings(config: Config) -> steps.PostProcessSettings:
-    e = config.eval
-    return steps.PostProcessSettings(center_threshold=e.center_threshold, nms_kernel=e.nms_kernel,
-                                     top_k=e.top_k)
 
 
 def open_data(cfg: DataConfig, cache_dir: str | None, *, stream: str | None = None) -> Any:
@@ -118,7 +65,7 @@ def panoptic_targets(sample: Sample, config: Config) -> dict[str, np.ndarray]:
 
 def gt_panoptic(semantic: np.ndarray, instance: np.ndarray | None, *,
                 ground_truth: str = "panopticapi", sigma: float = 8.0,
-                post: steps.PostProcessSettings = steps.PostProcessSettings()) -> np.ndarray:
+                post: EvalConfig = EvalConfig()) -> np.ndarray:
     """Ground-truth panoptic map [H, W] for PQ (class*1000 + k, void 255*1000).
 
     "panopticapi": :func:`panoptic_labels`; thing pixels without an instance id are crowd
@@ -142,7 +89,7 @@ def gt_panoptic(semantic: np.ndarray, instance: np.ndarray | None, *,
 def panoptic_ground_truth(config: Config) -> Callable[[np.ndarray, np.ndarray | None], np.ndarray]:
     """:func:`gt_panoptic` with the config's `eval.panoptic_ground_truth` and its settings."""
     return functools.partial(gt_panoptic, ground_truth=config.eval.panoptic_ground_truth,
-                             sigma=config.losses.instance_loss.sigma, post=post_settings(config))
+                             sigma=config.losses.instance_loss.sigma, post=config.eval)
 
 
 def _k_array(sample: Sample) -> np.ndarray:
@@ -243,7 +190,7 @@ def exclude_ids(config: Config) -> tuple[int, ...]:
 
 def make_predict(net: CoDEPSNet, config: Config) -> Callable:
     return jax.jit(lambda params, stats, images: steps.predict(net, params, stats, images,
-                                                               post_settings(config)))
+                                                               config.eval))
 
 
 def evaluate(net: CoDEPSNet, params: dict, batch_stats: dict, dataset: Any, config: Config, *,
@@ -434,7 +381,7 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
     predict_fn = make_predict(net, config)
     initial = jax.tree.map(jnp.copy, variables)
     updates = config.adapt.updates
-    trainable = tuple(m for m, on in config.adapt.trainable.as_dict().items() if on)
+    trainable = config.adapt.trainable.modules()
     tx = make_optimizer(config.adapt.lr)
     state = create_train_state(variables, tx=tx, trainable=trainable,
                                key=jax.random.PRNGKey(config.seed),
@@ -498,7 +445,9 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
         while stage_index < len(stages):
             ds, n_total, n_adapt, hw_t = targets[stage_index]
             stage = stages[stage_index]
-            step_fn = (steps.make_adapt_step(net, tx, adapt_settings(config, stage.ema_alpha))
+            stage_adapt = dataclasses.replace(
+                config.adapt, ema=dataclasses.replace(config.adapt.ema, alpha=stage.ema_alpha))
+            step_fn = (steps.make_adapt_step(net, tx, stage_adapt, config.losses, config.eval)
                        if updates else None)
             bar = tqdm(total=n_adapt, initial=position, desc=f"{method}: adapt"
                        + (f" (stage {stage_index + 1}/{len(stages)})" if len(stages) > 1 else ""),

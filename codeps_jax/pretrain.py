@@ -18,7 +18,7 @@ from codeps_jax.config import Config, dump_config
 from codeps_jax.errors import BadFrameError, UserError
 from codeps_jax.models.codeps import CoDEPSNet
 from codeps_jax.data.sample import resize_sample
-from codeps_jax.online import check_size, loss_settings, open_data, panoptic_targets
+from codeps_jax.online import check_size, open_data, panoptic_targets
 from codeps_jax.state import create_train_state, make_optimizer
 
 log = logging.getLogger("codeps_jax")
@@ -37,17 +37,6 @@ def _keys(config: Config) -> tuple[jax.Array, jax.Array]:
 def initial_variables(config: Config) -> dict:
     """The random initialisation `pretrain` starts from when it is given no variables."""
     return build_net(config).init(_keys(config)[0])
-
-
-def pretrain_settings(config: Config) -> steps.PretrainSettings:
-    p = config.pretrain
-    w = p.loss_weights
-    return steps.PretrainSettings(
-        w_depth_recon=w.depth_recon, w_depth_smooth=w.depth_smooth, w_semantic=w.semantic,
-        w_center=w.center, w_offset=w.offset, w_depth_supervised=w.depth_supervised,
-        w_pose_supervised=w.pose_supervised, flip=p.flip,
-        jitter=p.color_jitter,
-        loss=loss_settings(config))
 
 
 def training_example(sample, config: Config) -> dict[str, np.ndarray]:
@@ -102,7 +91,7 @@ def pretrain(config: Config, out_dir: Path, *, dataset: Any = None, variables: d
         check_variables(net, variables, where="initial variables")
     tx = make_optimizer(config.pretrain.lr)
     state = create_train_state(variables, tx=tx, trainable=tuple(variables["params"]), key=k_state)
-    step = steps.make_pretrain_step(net, tx, pretrain_settings(config))
+    step = steps.make_pretrain_step(net, tx, config.pretrain, config.losses)
     state = step.place_state(state)
     rng = np.random.default_rng(config.seed)
     bs = config.pretrain.batch_size

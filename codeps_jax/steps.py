@@ -1,8 +1,9 @@
 """The jitted steps: supervised+self-supervised pretraining, one online adaptation update, prediction.
 
 Each step is a module-level pure function `(state, batch) -> (state, outputs)`; static pieces (the
-network, the optimizer, the settings) are bound with `functools.partial` at the call site and the
-result is jitted once (`make_adapt_step`, `make_pretrain_step`).
+network, the optimizer, the frozen sub-configs of `codeps_jax.config`) are bound with
+`functools.partial` at the call site and the result is jitted once (`make_adapt_step`,
+`make_pretrain_step`).
 
 Batches are dicts of arrays. Images arrive as uint8 NHWC (one host->device copy per frame) and are
 turned into [0, 1] floats on the device. Intrinsics travel as float32 [..., 4] = (fx, fy, cx, cy).
@@ -10,7 +11,6 @@ turned into [0, 1] floats on the device. Intrinsics travel as float32 [..., 4] =
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 from typing import Any, Mapping
 
@@ -22,77 +22,14 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from codeps_jax import geometry, image_ops, losses, panoptic
 from codeps_jax.classes import IGNORE_LABEL, LABEL_DIVISOR, THING_IDS
-from codeps_jax.config import ColorJitterConfig as JitterSettings  # one definition of the jitter strengths
+from codeps_jax.config import (AdaptConfig, ColorJitterConfig, EvalConfig, LossesConfig,
+                               MixingConfig, PhotometricConfig, PretrainConfig)
 from codeps_jax.geometry import Intrinsics
 from codeps_jax.models.codeps import CoDEPSNet, pooled_features
 from codeps_jax.state import TrainState, all_finite, ema_update, select_tree, trainable_subtree
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-
-
-@dataclasses.dataclass(frozen=True)
-class PostProcessSettings:
-    center_threshold: float = 0.1
-    nms_kernel: int = 7
-    top_k: int = 200
-
-
-@dataclasses.dataclass(frozen=True)
-class LossSettings:
-    num_scales: int = 5
-    photometric_on_normalized: bool = False
-    photometric_downscale: str = "bilinear"  # bilinear (the release) | area
-    jittered_targets: bool = True  # the losses see the jittered frames (the release)
-    top_k_fraction: float = 0.2
-    on_probabilities: bool = False
-    instance_weighted: bool = True
-
-
-@dataclasses.dataclass(frozen=True)
-class AdaptSettings:
-    """Static configuration of `adapt_step` (hashable; changing it means a new compile)."""
-
-    trainable: tuple[str, ...] = ("pose_encoder", "depth_head", "pose_head", "semantic_head")
-    ema_modules: tuple[str, ...] = ("semantic_head",)
-    ema_alpha: float = 0.99
-    w_depth_recon: float = 10.0
-    w_depth_smooth: float = 0.001
-    w_semantic_source: float = 1.0
-    w_semantic_mix: float = 1.0
-    num_mixed: int = 2
-    mixing: str = "cutmix"  # cutmix | classmix | none
-    mix_rows: int = 2
-    mix_cols: int = 4
-    mix_cells: int = 2
-    mix_confidence: float = 0.0  # pseudo-labels below this EMA confidence are void (0: none)
-    mix_histogram_matching: bool = True  # each mix's source image styled like its target image
-    mix_target_labels: str = "ema"  # ema (pseudo-labels) | ground_truth (batch["mix_ground_truth"])
-    mix_exact_cells: bool = True  # False: the release's cut-mix cells, 1 px short
-    mix_ignore_out_of_view: bool = True  # False: the release's black pixels, border-padded labels
-    motion_gate: bool = True
-    motion_factor: float = 10.0
-    histogram_matching: bool = True  # source replay styled like the online frame (the paper)
-    # False (the release): each source frame matched to the online frame on its own; True: the
-    # three frames of a triplet matched as one stacked image (one mapping shared by the frames).
-    match_triplets_jointly: bool = False
-    jitter: JitterSettings = JitterSettings()
-    loss: LossSettings = LossSettings()
-    post: PostProcessSettings = PostProcessSettings()
-
-
-@dataclasses.dataclass(frozen=True)
-class PretrainSettings:
-    w_depth_recon: float = 10.0
-    w_depth_smooth: float = 0.001
-    w_semantic: float = 1.0
-    w_center: float = 20.0
-    w_offset: float = 0.1
-    w_depth_supervised: float = 0.0  # not in the paper: L1 of log depth where the source has it
-    w_pose_supervised: float = 0.0  # not in the paper: L1 of the relative poses (batch["motion"])
-    flip: bool = True
-    jitter: JitterSettings = JitterSettings()
-    loss: LossSettings = LossSettings()
 
 
 # ------------------------------------------------------------------------------------- helpers
@@ -118,7 +55,7 @@ def _normalize(images: jax.Array) -> jax.Array:
     return (images - jnp.asarray(IMAGENET_MEAN)) / jnp.asarray(IMAGENET_STD)
 
 
-def _jitter(key: jax.Array, triplets: jax.Array, s: JitterSettings) -> jax.Array:
+def _jitter(key: jax.Array, triplets: jax.Array, s: ColorJitterConfig) -> jax.Array:
     """float [B, 3, H, W, 3] -> same; one set of factors per sample, shared by its frames."""
     return image_ops.color_jitter(key, triplets, brightness=s.brightness, contrast=s.contrast,
                                   saturation=s.saturation, hue=s.hue)
@@ -141,24 +78,24 @@ def match_triplets(triplets: jax.Array, references: jax.Array, jointly: bool = F
 
 def photometric_and_smoothness(frames: jax.Array, depth: jax.Array, disp: jax.Array,
                                k: jax.Array, poses: jax.Array, key: jax.Array,
-                               s: LossSettings) -> tuple[jax.Array, jax.Array]:
+                               s: PhotometricConfig) -> tuple[jax.Array, jax.Array]:
     """Per-sample photometric and smoothness losses of triplets.
 
     Args:
       frames: float [B, 3, H, W, 3] in [0, 1], order (t-1, t, t+1): the images the losses
         compare (the colour-jittered network inputs or the plain frames, as the caller chooses;
-        `LossSettings.jittered_targets`).
+        `PhotometricConfig.jittered_targets`).
       depth, disp: float [B, H, W, 1] predicted for frame t.
       k: float [B, 4] intrinsics; poses: float [B, 2, 4, 4] (t->t-1, t->t+1).
     Returns:
       (photometric [B], smoothness [B]).
     """
-    if s.photometric_on_normalized:  # the release feeds ImageNet-normalised images to the loss
+    if s.on_normalized:  # the release feeds ImageNet-normalised images to the loss
         frames = _normalize(frames)
     target = frames[:, 1]
     neighbours = jnp.stack([frames[:, 0], frames[:, 2]], axis=1)
     pe = losses.photometric_loss(target, neighbours, depth, intrinsics(k), poses, key,
-                                 num_scales=s.num_scales, downscale=s.photometric_downscale)
+                                 num_scales=s.num_scales, downscale=s.downscale)
     sm = losses.smoothness_loss(disp, target)
     return pe, sm
 
@@ -184,7 +121,7 @@ def _poses(net, params, batch_stats, triplets, train):
 
 
 def predict_panoptic(net: CoDEPSNet, params: Mapping, batch_stats: Mapping, features,
-                     post: PostProcessSettings, logits: jax.Array | None = None) -> dict:
+                     post: EvalConfig, logits: jax.Array | None = None) -> dict:
     """Depth, semantics, instances and their panoptic fusion from encoder features.
 
     `logits` [B, H, W, C], when the caller already has the semantic head's output, is reused.
@@ -214,7 +151,7 @@ def predict_panoptic(net: CoDEPSNet, params: Mapping, batch_stats: Mapping, feat
 
 
 def predict(net: CoDEPSNet, params: Mapping, batch_stats: Mapping, images: jax.Array,
-            post: PostProcessSettings = PostProcessSettings()) -> dict:
+            post: EvalConfig = EvalConfig()) -> dict:
     """Inference of the (EMA) model on images uint8/float [B, H, W, 3]; see `predict_panoptic`.
 
     Also returns `features` float [B, C], the pooled last-stage encoder features.
@@ -247,7 +184,8 @@ def pseudo_labels(logits: jax.Array, confidence_threshold: float = 0.0) -> jax.A
 
 
 def _mixed_images(key, *, source_t, source_sem, source_k, mix_targets, mix_target_labels,
-                  target_k, settings: AdaptSettings, mix_references=None):
+                  target_k, mixing: MixingConfig, jitter: ColorJitterConfig,
+                  mix_references=None):
     """Cross-domain mixing (paper Sec. III-C): returns (images float [M, Hs, Ws, 3], labels [M, Hs, Ws]).
 
     Args:
@@ -262,35 +200,36 @@ def _mixed_images(key, *, source_t, source_sem, source_k, mix_targets, mix_targe
     m, hs, ws, _ = source_t.shape
     k_jit, k_mask = jax.random.split(key)
     # 1. style transfer: each source image histogram-matched to its own target image.
-    if settings.mix_histogram_matching:
+    if mixing.histogram_matching:
         references = to_uint8(mix_targets) if mix_references is None else mix_references
         styled = image_ops.match_histograms(source_t, references)
     else:
         styled = source_t
-    styled = _jitter(k_jit, to_float(styled)[:, None], settings.jitter)[:, 0]
+    styled = _jitter(k_jit, to_float(styled)[:, None], jitter)[:, 0]
     # 2. the target image seen through the source camera (constant depth).
     warped, warped_labels = image_ops.warp_to_camera(
         mix_targets, mix_target_labels, intrinsics(target_k), intrinsics(source_k), (hs, ws),
-        ignore_out_of_view=settings.mix_ignore_out_of_view)
+        ignore_out_of_view=mixing.ignore_out_of_view)
     # 3. paste: grid cells of the warped target (cut-mix) or source classes (DACS class-mix).
     keys = jax.random.split(k_mask, m)
     source_sem = source_sem.astype(jnp.int32)
-    if settings.mixing == "classmix":
+    if mixing.mode == "classmix":
         # DACS: pixels of half of the source classes go onto the (warped) target image.
         masks = jax.vmap(image_ops.classmix_mask)(keys, source_sem)
         images = jnp.where(masks[..., None], styled, warped)
         labels = jnp.where(masks, source_sem, warped_labels)
     else:
         masks = jax.vmap(lambda k: image_ops.cutmix_mask(
-            k, (hs, ws), rows=settings.mix_rows, cols=settings.mix_cols,
-            num_cells=settings.mix_cells, exact_cells=settings.mix_exact_cells))(keys)
+            k, (hs, ws), rows=mixing.rows, cols=mixing.cols,
+            num_cells=mixing.num_cells, exact_cells=mixing.exact_cells))(keys)
         images = jnp.where(masks[..., None], warped, styled)
         labels = jnp.where(masks, warped_labels, source_sem)
     return images, labels
 
 
 def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPSNet,
-               tx: optax.GradientTransformation, settings: AdaptSettings):
+               tx: optax.GradientTransformation, adapt: AdaptConfig, loss: LossesConfig,
+               post: EvalConfig):
     """One online update: everything for one incoming frame in one call.
 
     Args:
@@ -301,17 +240,18 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
           an empty slot while the target buffer is still filling);
         source uint8 [Ns, 3, Hs, Ws, 3]; source_k float [Ns, 4]; source_semantic uint8 [Ns, Hs, Ws];
           source_weights float [Ns, Hs, Ws] (CE pixel weights: 3 small instances, 0 void);
-        mix_ground_truth uint8 [min(2, 1 + Nt), Ht, Wt], only with mix_target_labels
+        mix_ground_truth uint8 [min(2, 1 + Nt), Ht, Wt], only with adapt.mixing.target_labels
           "ground_truth": the labels of the online frame and of target-replay frame 0, used in
           place of the EMA pseudo-labels.
+      adapt, loss: the adaptation and loss options; post: the panoptic post-processing of the
+        predictions (center_threshold, nms_kernel, top_k).
     Returns:
       (new state, outputs): outputs hold the EMA model's protocol-1 predictions of the online frame
       *before* the update (depth [Ht, Wt], semantic, panoptic, center, offset), the pooled encoder
       features [C] of the online frame, the loss terms, `accepted` (False: non-finite update
       rejected), `gated` (the motion gate dropped the online frame) and `motion` (its magnitude).
     """
-    s = settings
-    trainable = s.trainable
+    trainable = adapt.trainable.modules()
     key = jax.random.fold_in(state.key, state.step)
     k_noise, k_jit_t, k_jit_s, k_mix, k_pick = jax.random.split(key, 5)
 
@@ -320,9 +260,9 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
     nt = target.shape[0]
     ns = batch["source"].shape[0]
     target_valid = batch["target_valid"].astype(jnp.float32)
-    if ns and s.histogram_matching:  # styled like the (un-jittered) online frame t
+    if ns and adapt.histogram_matching:  # styled like the (un-jittered) online frame t
         source_hm = match_triplets(batch["source"], jnp.broadcast_to(
-            batch["online"][1], (ns,) + batch["online"].shape[1:]), s.match_triplets_jointly)
+            batch["online"][1], (ns,) + batch["online"].shape[1:]), adapt.match_triplets_jointly)
         source = to_float(source_hm)
     elif ns:
         source = to_float(batch["source"])
@@ -330,11 +270,11 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
         source = jnp.zeros((0,) + batch["source"].shape[1:], jnp.float32)
 
     # Network inputs: online as is, replay colour-jittered (one draw per triplet).
-    group_t = jnp.concatenate([online, _jitter(k_jit_t, target, s.jitter)], axis=0)
-    group_s = _jitter(k_jit_s, source, s.jitter) if ns else source
+    group_t = jnp.concatenate([online, _jitter(k_jit_t, target, adapt.color_jitter)], axis=0)
+    group_s = _jitter(k_jit_s, source, adapt.color_jitter) if ns else source
     # What the photometric and smoothness losses compare: the network inputs (the release) or
     # the un-jittered frames.
-    if s.loss.jittered_targets:
+    if loss.photometric.jittered_targets:
         frames_t, frames_s = group_t, group_s
     else:
         frames_t, frames_s = jnp.concatenate([online, target], axis=0), source
@@ -349,16 +289,16 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
     ema = state.ema_params
     n_ema = min(2, 1 + nt)
     ema_logits = net.semantics(ema["semantic_head"], jax.tree.map(lambda f: f[:n_ema], feats_t0))
-    if s.mix_target_labels == "ground_truth":  # diagnostic upper bound: the target's own labels
+    if adapt.mixing.target_labels == "ground_truth":  # diagnostic upper bound: the true labels
         pseudo = batch["mix_ground_truth"].astype(jnp.int32)
     else:
-        pseudo = pseudo_labels(ema_logits, s.mix_confidence)  # [n_ema, Ht, Wt]
-    preds = predict_panoptic(net, ema, stats0, jax.tree.map(lambda f: f[:1], feats_t0), s.post,
+        pseudo = pseudo_labels(ema_logits, adapt.mixing.confidence_threshold)  # [n_ema, Ht, Wt]
+    preds = predict_panoptic(net, ema, stats0, jax.tree.map(lambda f: f[:1], feats_t0), post,
                              logits=ema_logits[:1])
 
     # Mixed images (source camera): mix 0 targets the online frame, mix 1 a target-replay frame
     # (the online frame while the target buffer is still empty).
-    m = min(s.num_mixed, ns) if s.mixing != "none" else 0
+    m = min(adapt.batch.mixed, ns) if adapt.mixing.mode != "none" else 0
     if m:
         idx = jnp.array([0] + [1] * (m - 1)) if n_ema > 1 else jnp.zeros((m,), jnp.int32)
         use_replay = (idx == 1) & (target_valid[0] > 0 if nt else False)
@@ -370,8 +310,8 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
         mixed, mixed_labels = _mixed_images(
             k_mix, source_t=batch["source"][:m, 1], source_sem=batch["source_semantic"][:m],
             source_k=batch["source_k"][:m], mix_targets=mix_targets,
-            mix_target_labels=mix_labels, target_k=k_t[idx], settings=s,
-            mix_references=plain_t[idx])
+            mix_target_labels=mix_labels, target_k=k_t[idx], mixing=adapt.mixing,
+            jitter=adapt.color_jitter, mix_references=plain_t[idx])
         group_sem = jnp.concatenate([group_s[:, 1], mixed], axis=0)
     else:
         group_sem = group_s[:, 1]
@@ -414,23 +354,24 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
         disp_t, depth_t = net.depth(p["depth_head"], feats_t)
         kn_t, kn_s = jax.random.split(k_noise)
         pe_t, sm_t = photometric_and_smoothness(frames_t, depth_t, disp_t, k_t, poses_t, kn_t,
-                                                s.loss)
+                                                loss.photometric)
         pe_s = sm_s = jnp.zeros((0,))
         if ns:
             feats_src = jax.tree.map(lambda f: f[:ns], feats_s)
             disp_s, depth_s = net.depth(p["depth_head"], feats_src)
             pe_s, sm_s = photometric_and_smoothness(frames_s, depth_s, disp_s, batch["source_k"],
-                                                    poses_s, kn_s, s.loss)
+                                                    poses_s, kn_s, loss.photometric)
 
         magnitude = jax.lax.stop_gradient(jnp.mean(jnp.linalg.norm(poses_t[0, :, :3, 3], axis=-1)))
-        gated = s.motion_gate & window_full & (window_mean > s.motion_factor * magnitude)
+        gate = adapt.motion_gate
+        gated = gate.enabled & window_full & (window_mean > gate.factor * magnitude)
         w = jnp.concatenate([jnp.where(gated, 0.0, 1.0)[None], target_valid, jnp.ones((ns,))])
         pe = _weighted_mean(jnp.concatenate([pe_t, pe_s]), w)
         sm = _weighted_mean(jnp.concatenate([sm_t, sm_s]), w)
 
         bce = functools.partial(losses.bootstrapped_cross_entropy,
-                                top_k_fraction=s.loss.top_k_fraction,
-                                on_probabilities=s.loss.on_probabilities)
+                                top_k_fraction=loss.semantic_loss.top_k,
+                                on_probabilities=loss.semantic_loss.on_probabilities)
         ce_source = ce_mix = jnp.zeros(())
         if ns:
             logits = net.semantics(p["semantic_head"], feats_s)
@@ -439,8 +380,9 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
         if m:
             ce_mix = bce(logits[ns:], mixed_labels.astype(jnp.int32),
                          jnp.ones(mixed_labels.shape, jnp.float32))
-        total = (s.w_depth_recon * pe + s.w_depth_smooth * sm
-                 + s.w_semantic_source * ce_source + s.w_semantic_mix * ce_mix)
+        lw = adapt.loss_weights
+        total = (lw.depth_recon * pe + lw.depth_smooth * sm
+                 + lw.semantic_source * ce_source + lw.semantic_mix * ce_mix)
         terms = {"loss": total, "photometric": pe, "smoothness": sm, "ce_source": ce_source,
                  "ce_mix": ce_mix}
         return total, (terms, {k: stats[k] for k in stats if k in trainable}, magnitude, gated)
@@ -451,7 +393,7 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
     updates, opt_state = tx.update(grads, state.opt_state, tp)
     new_params = {**p0, **optax.apply_updates(tp, updates)}
     new_batch_stats = {**stats0, **new_stats}
-    new_ema = ema_update(ema, new_params, alpha=s.ema_alpha, modules=s.ema_modules)
+    new_ema = ema_update(ema, new_params, alpha=adapt.ema.alpha, modules=adapt.ema.modules)
 
     add = accepted & ~gated & jnp.isfinite(magnitude)
     slot = state.motion_count % state.motion_window.shape[0]
@@ -472,9 +414,10 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
     return new_state, outputs
 
 
-def make_adapt_step(net: CoDEPSNet, tx: optax.GradientTransformation, settings: AdaptSettings):
+def make_adapt_step(net: CoDEPSNet, tx: optax.GradientTransformation, adapt: AdaptConfig,
+                    loss: LossesConfig, post: EvalConfig):
     """`adapt_step` with its static pieces bound, jitted once, the state donated."""
-    return jax.jit(functools.partial(adapt_step, net=net, tx=tx, settings=settings),
+    return jax.jit(functools.partial(adapt_step, net=net, tx=tx, adapt=adapt, loss=loss, post=post),
                    donate_argnums=(0,))
 
 
@@ -482,21 +425,23 @@ def make_adapt_step(net: CoDEPSNet, tx: optax.GradientTransformation, settings: 
 
 
 def pretrain_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPSNet,
-                  tx: optax.GradientTransformation, settings: PretrainSettings):
+                  tx: optax.GradientTransformation, pretrain: PretrainConfig,
+                  loss: LossesConfig):
     """One supervised panoptic + self-supervised depth update on source triplets.
 
     Args:
       batch: dict with frames uint8 [B, 3, H, W, 3]; k float [B, 4]; semantic uint8 [B, H, W];
         semantic_weights, center_weights, offset_weights float [B, H, W]; center float
-        [B, H, W, 1]; offset float [B, H, W, 2] (y, x); with `w_depth_supervised` > 0 also depth
-        float [B, H, W] (metres, 0 where unknown), with `w_pose_supervised` > 0 motion float
-        [B, 2, 4, 4] (the true transforms from camera t to t-1 and t+1); with either > 0
-        supervised float [B] in {0, 1}, the batch's switch for both terms (one compile for the
-        steps with and without them).
+        [B, H, W, 1]; offset float [B, H, W, 2] (y, x); with `loss_weights.depth_supervised` > 0
+        also depth float [B, H, W] (metres, 0 where unknown), with `loss_weights.pose_supervised`
+        > 0 motion float [B, 2, 4, 4] (the true transforms from camera t to t-1 and t+1); with
+        either > 0 supervised float [B] in {0, 1}, the batch's switch for both terms (one compile
+        for the steps with and without them).
+      pretrain, loss: the pretraining and loss options.
     Returns:
       (new state, loss terms); every module is trained, BatchNorm in training mode.
     """
-    s = settings
+    lw = pretrain.loss_weights
     key = jax.random.fold_in(state.key, state.step)
     k_flip, k_jit, k_noise = jax.random.split(key, 3)
     frames = to_float(batch["frames"])
@@ -505,11 +450,11 @@ def pretrain_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoD
     sem = batch["semantic"].astype(jnp.int32)
     sem_w, center, center_w = batch["semantic_weights"], batch["center"], batch["center_weights"]
     offset, offset_w = batch["offset"], batch["offset_weights"]
-    depth_supervised = s.w_depth_supervised > 0
+    depth_supervised = lw.depth_supervised > 0
     gt_depth = batch["depth"] if depth_supervised else jnp.zeros_like(sem_w)
-    pose_supervised = s.w_pose_supervised > 0
+    pose_supervised = lw.pose_supervised > 0
     motion = batch["motion"] if pose_supervised else None
-    if s.flip:  # each sample mirrored with probability 1/2, annotations and camera with it
+    if pretrain.flip:  # each sample mirrored with probability 1/2, annotations and camera with it
         flip = jax.random.bernoulli(k_flip, 0.5, (b,))
         f = image_ops.flip_horizontal(frames, maps=(center,),
                                       labels=(sem, sem_w, center_w, offset_w, gt_depth),
@@ -523,9 +468,9 @@ def pretrain_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoD
         if pose_supervised:
             motion = pick(geometry.mirror_motion(motion), motion)
         k = k.at[:, 2].set(jnp.where(flip, f.intrinsics.cx, k[:, 2]))
-    inputs = _jitter(k_jit, frames, s.jitter)
+    inputs = _jitter(k_jit, frames, pretrain.color_jitter)
     # the losses compare the jittered network inputs (the release) or the un-jittered frames
-    loss_frames = inputs if s.loss.jittered_targets else frames
+    loss_frames = inputs if loss.photometric.jittered_targets else frames
 
     def loss_fn(params):
         stats = dict(state.batch_stats)
@@ -533,27 +478,29 @@ def pretrain_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoD
         disp, depth = net.depth(params["depth_head"], feats)
         poses, st = _poses(net, params, stats, inputs, True)
         stats.update(st)
-        pe, sm = photometric_and_smoothness(loss_frames, depth, disp, k, poses, k_noise, s.loss)
+        pe, sm = photometric_and_smoothness(loss_frames, depth, disp, k, poses, k_noise,
+                                            loss.photometric)
         logits = net.semantics(params["semantic_head"], feats)
         ce = losses.bootstrapped_cross_entropy(logits, sem, sem_w,
-                                               top_k_fraction=s.loss.top_k_fraction,
-                                               on_probabilities=s.loss.on_probabilities)
+                                               top_k_fraction=loss.semantic_loss.top_k,
+                                               on_probabilities=loss.semantic_loss.on_probabilities)
         inst, stats["instance_head"] = net.instances(params["instance_head"],
                                                      stats["instance_head"], feats, train=True)
-        lc = losses.center_loss(inst["center"], center, center_w, weighted=s.loss.instance_weighted)
-        lo = losses.offset_loss(inst["offset"], offset, offset_w, weighted=s.loss.instance_weighted)
+        weighted = loss.instance_loss.weighted
+        lc = losses.center_loss(inst["center"], center, center_w, weighted=weighted)
+        lo = losses.offset_loss(inst["offset"], offset, offset_w, weighted=weighted)
         pe, sm = jnp.mean(pe), jnp.mean(sm)
-        total = (s.w_depth_recon * pe + s.w_depth_smooth * sm + s.w_semantic * ce
-                 + s.w_center * lc + s.w_offset * lo)
+        total = (lw.depth_recon * pe + lw.depth_smooth * sm + lw.semantic * ce
+                 + lw.center * lc + lw.offset * lo)
         terms = {"loss": total, "photometric": pe, "smoothness": sm, "ce": ce, "center": lc,
                  "offset": lo}
         if depth_supervised:
             sd = losses.supervised_depth_loss(depth, gt_depth)
-            total = total + s.w_depth_supervised * jnp.mean(batch["supervised"]) * sd
+            total = total + lw.depth_supervised * jnp.mean(batch["supervised"]) * sd
             terms.update(loss=total, depth_supervised=sd)
         if pose_supervised:
             sp = losses.supervised_pose_loss(poses, motion)
-            total = total + s.w_pose_supervised * jnp.mean(batch["supervised"]) * sp
+            total = total + lw.pose_supervised * jnp.mean(batch["supervised"]) * sp
             terms.update(loss=total, pose_supervised=sp)
         return total, (terms, stats)
 
@@ -574,7 +521,8 @@ def pretrain_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoD
 
 
 def make_pretrain_step(net: CoDEPSNet, tx: optax.GradientTransformation,
-                       settings: PretrainSettings, devices: list | None = None):
+                       pretrain: PretrainConfig, loss: LossesConfig,
+                       devices: list | None = None):
     """The pretraining step, data-parallel over `devices` (default: all).
 
     The batch is sharded along its first axis over a 1-D mesh ("data"), the state replicated;
@@ -586,7 +534,7 @@ def make_pretrain_step(net: CoDEPSNet, tx: optax.GradientTransformation,
     mesh = Mesh(np.array(devices), ("data",))
     replicated = NamedSharding(mesh, PartitionSpec())
     data = NamedSharding(mesh, PartitionSpec("data"))
-    step = jax.jit(functools.partial(pretrain_step, net=net, tx=tx, settings=settings),
+    step = jax.jit(functools.partial(pretrain_step, net=net, tx=tx, pretrain=pretrain, loss=loss),
                    in_shardings=(replicated, data), out_shardings=(replicated, replicated),
                    donate_argnums=(0,))
 

@@ -287,6 +287,7 @@ def test_photometric_loss_rejects_bad_shapes():
 @pytest.mark.parametrize("downscale", ["bilinear", "area"])
 def test_photometric_and_smoothness_passes_the_downscale_setting(downscale):
     from codeps_jax import steps  # the training step's wrapper around photometric_loss
+    from codeps_jax.config import PhotometricConfig
 
     rng = np.random.default_rng(8)
     frames = _smooth_images(rng, (B, 3, H, W, 3))
@@ -294,9 +295,9 @@ def test_photometric_and_smoothness_passes_the_downscale_setting(downscale):
     k = np.array([[20.0, 19.0, 15.3, 7.4], [24.0, 22.0, 16.1, 7.9]], np.float32)
     T = _poses(rng)
     key = jax.random.PRNGKey(4)
-    settings_ = steps.LossSettings(num_scales=3, photometric_downscale=downscale)
+    photometric = PhotometricConfig(num_scales=3, downscale=downscale)
     pe, _ = jax.jit(steps.photometric_and_smoothness, static_argnums=6)(frames, depth, 1.0 / depth, k, T, key,
-                                                                         settings_)
+                                                                         photometric)
     direct = _photometric(frames[:, 1], frames[:, [0, 2]], depth, _camera(), T, key, num_scales=3,
                           downscale=downscale)
     np.testing.assert_allclose(pe, direct, atol=1e-6)

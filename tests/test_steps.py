@@ -18,6 +18,8 @@ import numpy as np
 import pytest
 
 from codeps_jax import steps
+from codeps_jax.config import (AdaptConfig, ColorJitterConfig, EmaConfig, EvalConfig, LossesConfig,
+                               MixingConfig, PhotometricConfig, PretrainConfig, PretrainWeights)
 from codeps_jax.models.codeps import CoDEPSNet
 from codeps_jax.state import create_train_state, ema_update, make_optimizer
 
@@ -25,7 +27,9 @@ HT, WT, HS, WS = 32, 96, 32, 64
 K_T = np.array([37.0, 37.0, 47.5, 20.0], np.float32)
 K_S = np.array([70.0, 70.0, 31.5, 15.5], np.float32)
 ALPHA = 0.9
-SETTINGS = steps.AdaptSettings(ema_alpha=ALPHA, post=steps.PostProcessSettings(top_k=16))
+ADAPT = AdaptConfig(ema=EmaConfig(alpha=ALPHA))
+STATIC = {"adapt": ADAPT, "loss": LossesConfig(), "post": EvalConfig(top_k=16)}  # adapt_step's
+NO_JITTER = ColorJitterConfig(brightness=0.0, contrast=0.0, saturation=0.0, hue=0.0)
 TRACES = []
 
 
@@ -56,11 +60,11 @@ def setup():
     net = CoDEPSNet(encoder_depth=18, pose_encoder_depth=18)
     variables = net.init(jax.random.PRNGKey(0), (HS, WS))
     tx = make_optimizer(1e-3)
-    step = jax.jit(functools.partial(_counted_step, net=net, tx=tx, settings=SETTINGS))
+    step = jax.jit(functools.partial(_counted_step, net=net, tx=tx, **STATIC))
 
     def fresh():
         return create_train_state(jax.tree.map(jnp.copy, variables), tx=tx,
-                                  trainable=SETTINGS.trainable, key=jax.random.PRNGKey(1),
+                                  trainable=ADAPT.trainable.modules(), key=jax.random.PRNGKey(1),
                                   motion_window=4)
 
     return net, variables, step, fresh
@@ -148,14 +152,15 @@ def test_motion_gate_drops_a_stopped_camera(setup):
 
 
 def test_ground_truth_mixing_uses_the_given_labels_in_place_of_the_pseudo_labels(setup):
-    """mix_target_labels="ground_truth" (the diagnostic upper bound): given the EMA model's own
+    """mixing.target_labels="ground_truth" (the diagnostic upper bound): given the EMA model's own
     argmax of the online frame, the step is the pseudo-label step; other labels steer the semantic
     head and leave the other losses and the depth head alone. Empty target buffer, so both mixes
     cut from the (un-jittered) online frame."""
     net, _, step, fresh = setup
     tx = make_optimizer(1e-3)
-    gt_settings = dataclasses.replace(SETTINGS, mix_target_labels="ground_truth")
-    gt_step = jax.jit(functools.partial(steps.adapt_step, net=net, tx=tx, settings=gt_settings))
+    gt_adapt = dataclasses.replace(ADAPT, mixing=MixingConfig(target_labels="ground_truth"))
+    gt_step = jax.jit(functools.partial(steps.adapt_step, net=net, tx=tx,
+                                        **dict(STATIC, adapt=gt_adapt)))
     rng = np.random.default_rng(11)
     batch = make_batch(rng, valid=(0.0, 0.0))
     state = fresh()
@@ -218,9 +223,9 @@ def test_mixed_images_paste_target_cells_onto_the_styled_source(histogram_matchi
     pseudo = rng.integers(7, 14, (m, hs, wt)).astype(np.int32)             # classes 7-13
     k_s = np.tile([20.0, 20.0, 15.5, 7.5], (m, 1)).astype(np.float32)
     k_t = np.tile([20.0, 20.0, 23.5, 7.5], (m, 1)).astype(np.float32)
-    no_jitter = steps.JitterSettings(brightness=0.0, contrast=0.0, saturation=0.0, hue=0.0)
-    settings = steps.AdaptSettings(jitter=no_jitter, mix_histogram_matching=histogram_matching)
-    images, labels = jax.jit(functools.partial(steps._mixed_images, settings=settings))(
+    mixing = MixingConfig(histogram_matching=histogram_matching)
+    images, labels = jax.jit(functools.partial(steps._mixed_images, mixing=mixing,
+                                               jitter=NO_JITTER))(
         jax.random.PRNGKey(2), source_t=source, source_sem=source_sem, source_k=k_s,
         mix_targets=jnp.asarray(target, jnp.float32) / 255, mix_target_labels=pseudo, target_k=k_t,
         mix_references=reference)
@@ -239,8 +244,8 @@ def test_mixed_images_paste_target_cells_onto_the_styled_source(histogram_matchi
 
 
 def test_mixed_images_with_the_releases_cells_and_padding():
-    """mix_exact_cells=False pastes the release's cells (each (8-1) x (8-1) on 16x32 / 2x4);
-    mix_ignore_out_of_view=False pastes border-padded labels where the target camera sees nothing."""
+    """exact_cells=False pastes the release's cells (each (8-1) x (8-1) on 16x32 / 2x4);
+    ignore_out_of_view=False pastes border-padded labels where the target camera sees nothing."""
     rng = np.random.default_rng(6)
     m, hs, ws, wt = 2, 16, 32, 24
     source = rng.integers(0, 128, (m, hs, ws, 3), dtype=np.uint8)
@@ -250,8 +255,9 @@ def test_mixed_images_with_the_releases_cells_and_padding():
     k = np.tile([20.0, 20.0, 15.5, 7.5], (m, 1)).astype(np.float32)  # the target sees less
     k_t = np.tile([20.0, 20.0, 11.5, 7.5], (m, 1)).astype(np.float32)
     for exact, ignore in ((True, True), (False, False)):
-        settings = steps.AdaptSettings(mix_exact_cells=exact, mix_ignore_out_of_view=ignore)
-        _, labels = jax.jit(functools.partial(steps._mixed_images, settings=settings))(
+        mixing = MixingConfig(exact_cells=exact, ignore_out_of_view=ignore)
+        _, labels = jax.jit(functools.partial(steps._mixed_images, mixing=mixing,
+                                              jitter=ColorJitterConfig()))(
             jax.random.PRNGKey(3), source_t=source, source_sem=source_sem, source_k=k,
             mix_targets=jnp.asarray(target, jnp.float32) / 255, mix_target_labels=pseudo,
             target_k=k_t)
@@ -268,14 +274,14 @@ def _float(images):
     return jnp.asarray(images, jnp.float32) / 255
 
 
-def _network_inputs(state, batch, settings=SETTINGS):
+def _network_inputs(state, batch, jitter=ADAPT.color_jitter):
     """The step's network inputs, rebuilt with its keys: (online [1, 3, ...] as is, target replay
     and source replay colour-jittered; the source first matched frame by frame to online frame t)."""
     _, k_jit_t, k_jit_s, _, _ = jax.random.split(jax.random.fold_in(state.key, state.step), 5)
     refs = np.broadcast_to(batch["online"][1], (len(batch["source"]),) + batch["online"].shape[1:])
     source = _float(jax.jit(steps.match_triplets)(batch["source"], refs))
-    return (_float(batch["online"])[None], steps._jitter(k_jit_t, _float(batch["target"]), settings.jitter),
-            steps._jitter(k_jit_s, source, settings.jitter))
+    return (_float(batch["online"])[None], steps._jitter(k_jit_t, _float(batch["target"]), jitter),
+            steps._jitter(k_jit_s, source, jitter))
 
 
 def _pose_bn1_moments(kernel, triplets):
@@ -376,7 +382,7 @@ def _fixed_state(tx, trainable):
                               trainable=trainable, key=jax.random.PRNGKey(1), motion_window=4)
 
 
-def _reference_terms(net, params, groups, ks, keys, loss=steps.LossSettings()):
+def _reference_terms(net, params, groups, ks, keys, photometric=PhotometricConfig()):
     """Per-sample (photometric, smoothness) of each group of triplets, concatenated, from the
     fixed net's depth and motion: the loss functions called on their own."""
     terms = jax.jit(steps.photometric_and_smoothness, static_argnums=6)  # eager: ~10x slower
@@ -386,7 +392,7 @@ def _reference_terms(net, params, groups, ks, keys, loss=steps.LossSettings()):
         (to_prev, to_next), _ = net.poses({m: params[m] for m in POSE}, {}, frames[:, 0],
                                           frames[:, 1], frames[:, 2], train=True)
         pe, sm = terms(frames, depth, disp, jnp.asarray(k), jnp.stack([to_prev, to_next], 1),
-                       key, loss)
+                       key, photometric)
         pes.append(pe)
         sms.append(sm)
     return np.concatenate(pes), np.concatenate(sms)
@@ -407,10 +413,10 @@ def test_adaptation_losses_and_mixes_see_the_images_the_release_uses(monkeypatch
 
     monkeypatch.setattr(steps, "_mixed_images", recording)
     net, tx = _FixedNet(), make_optimizer(1e-3)
-    state = _fixed_state(tx, SETTINGS.trainable)
+    state = _fixed_state(tx, ADAPT.trainable.modules())
     batch = make_batch(np.random.default_rng(9), valid=(1.0, 0.0))
     online, replay, source = _network_inputs(state, batch)
-    step = jax.jit(functools.partial(steps.adapt_step, net=net, tx=tx, settings=SETTINGS))
+    step = jax.jit(functools.partial(steps.adapt_step, net=net, tx=tx, **STATIC))
     _, out = step(state, batch)
     jax.effects_barrier()
 
@@ -449,15 +455,15 @@ def test_pretraining_losses_compare_the_jittered_frames(jittered_targets):
              "semantic": np.zeros((b, HS, WS), np.uint8), "semantic_weights": zeros,
              "center": zeros[..., None], "center_weights": zeros,
              "offset": np.zeros((b, HS, WS, 2), np.float32), "offset_weights": zeros}
-    loss = steps.LossSettings(jittered_targets=jittered_targets)
-    settings = steps.PretrainSettings(flip=False, loss=loss)
+    loss = LossesConfig(photometric=PhotometricConfig(jittered_targets=jittered_targets))
+    pretrain = PretrainConfig(flip=False)
     state = _fixed_state(tx, ("encoder", "pose_encoder", "depth_head", "pose_head",
                               "semantic_head", "instance_head"))
-    _, terms = jax.jit(functools.partial(steps.pretrain_step, net=net, tx=tx, settings=settings))(
-        state, batch)
+    _, terms = jax.jit(functools.partial(steps.pretrain_step, net=net, tx=tx, pretrain=pretrain,
+                                         loss=loss))(state, batch)
     _, k_jit, k_noise = jax.random.split(jax.random.fold_in(state.key, state.step), 3)
     frames = _float(batch["frames"])
-    jittered = steps._jitter(k_jit, frames, settings.jitter)
+    jittered = steps._jitter(k_jit, frames, pretrain.color_jitter)
     assert float(jnp.abs(jittered - frames).max()) > 0.05
     want, other = ([np.mean(t) for t in _reference_terms(net, state.params, (x,), (batch["k"],),
                                                          (k_noise,))]
@@ -492,6 +498,7 @@ _PARALLEL = textwrap.dedent("""
     import json, sys
     import jax, jax.numpy as jnp, numpy as np, optax
     from codeps_jax import steps
+    from codeps_jax.config import LossesConfig, PretrainConfig
     from codeps_jax.models.codeps import CoDEPSNet
     from codeps_jax.state import create_train_state, make_optimizer
     assert jax.device_count() == 2, jax.devices()
@@ -507,7 +514,7 @@ _PARALLEL = textwrap.dedent("""
              "center_weights": np.ones((b, h, w), np.float32),
              "offset": rng.normal(size=(b, h, w, 2)).astype(np.float32),
              "offset_weights": np.ones((b, h, w), np.float32)}
-    settings = steps.PretrainSettings(flip=True)
+    pretrain = PretrainConfig(flip=True)
     results = []
     for devices in (jax.devices()[:1], jax.devices()):
         variables = net.init(jax.random.PRNGKey(0), (h, w))
@@ -517,7 +524,7 @@ _PARALLEL = textwrap.dedent("""
         state = create_train_state(variables, tx=tx, trainable=tuple(variables["params"]),
                                    key=jax.random.PRNGKey(3))
         p0 = jax.device_get(state.params)
-        step = steps.make_pretrain_step(net, tx, settings, devices=devices)
+        step = steps.make_pretrain_step(net, tx, pretrain, LossesConfig(), devices=devices)
         state = step.place_state(state)
         state, terms = step(state, step.shard_batch(batch))
         update = jax.tree.map(lambda a, b: np.asarray(a) - b, jax.device_get(state.params), p0)
@@ -564,13 +571,13 @@ def test_supervised_depth_term_follows_the_flip_and_is_learned():
              "semantic_weights": zeros, "center": zeros[..., None], "center_weights": zeros,
              "offset": np.zeros((b, h, w, 2), np.float32), "offset_weights": zeros,
              "depth": depth, "supervised": np.ones((b,), np.float32)}
-    settings = steps.PretrainSettings(
-        w_depth_recon=0.0, w_depth_smooth=0.0, w_semantic=0.0, w_center=0.0, w_offset=0.0,
-        w_depth_supervised=1.0, flip=True, jitter=steps.JitterSettings(0.0, 0.0, 0.0, 0.0))
+    weights = PretrainWeights(depth_recon=0.0, depth_smooth=0.0, semantic=0.0, center=0.0,
+                              offset=0.0, depth_supervised=1.0)
+    pretrain = PretrainConfig(loss_weights=weights, flip=True, color_jitter=NO_JITTER)
     tx = make_optimizer(1e-3)
     state = create_train_state(variables, tx=tx, trainable=tuple(variables["params"]),
                                key=jax.random.PRNGKey(3))
-    step = steps.make_pretrain_step(net, tx, settings, devices=jax.devices()[:1])
+    step = steps.make_pretrain_step(net, tx, pretrain, LossesConfig(), devices=jax.devices()[:1])
     state = step.place_state(state)
     history = []
     for _ in range(30):
