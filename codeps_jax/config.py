@@ -97,7 +97,6 @@ class PretrainWeights:
     semantic: float = 1.0
     center: float = 20.0
     offset: float = 0.1
-    thing_mask: float = 0.5
     # Not in the paper: L1 of log depth against the source's true depth and L1 of the relative
     # poses against its true camera motion (sources that know them: the synthetic world).
     depth_supervised: float = 0.0
