@@ -128,7 +128,8 @@ class AdaptWeights:
 
 @dataclasses.dataclass(frozen=True)
 class BatchComposition:
-    online: int = 1
+    """Replay samples per update, beside the one online frame (the step takes exactly one)."""
+
     target_replay: int = 2
     source_replay: int = 2
     mixed: int = 2
@@ -275,7 +276,6 @@ class Config:
              self.replay_buffer.target_sampling in ("diversity", "random")),
             ("adapt.ema.alpha", 0.0 <= self.adapt.ema.alpha <= 1.0),
             ("adapt.adapt_fraction", 0.0 < self.adapt.adapt_fraction <= 1.0),
-            ("adapt.batch.online", self.adapt.batch.online == 1),
             ("adapt.batch.source_replay", self.adapt.batch.source_replay >= 0),
             ("adapt.batch.target_replay", self.adapt.batch.target_replay >= 0),
             ("adapt.batch.mixed",

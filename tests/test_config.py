@@ -31,8 +31,8 @@ def test_paper_defaults_match_design():
     c = load_config(Path("configs/cityscapes_to_kitti360.yaml"))
     assert c.replay_buffer.source_size == c.replay_buffer.target_size == 300
     assert c.replay_buffer.temperature == 0.01 and c.replay_buffer.similarity_threshold == 0.95
-    assert (c.adapt.batch.online, c.adapt.batch.target_replay, c.adapt.batch.source_replay,
-            c.adapt.batch.mixed) == (1, 2, 2, 2)
+    assert (c.adapt.batch.target_replay, c.adapt.batch.source_replay,
+            c.adapt.batch.mixed) == (2, 2, 2)
     assert c.adapt.ema.alpha == 0.99 and c.adapt.mixing.num_cells == 2
     assert not c.adapt.trainable.encoder and not c.adapt.trainable.instance_head
     assert (c.target.height, c.target.width) == (384, 1408)

@@ -6,7 +6,7 @@ method: codeps
 target: {kind: kitti360, root: data/kitti360, sequence: 2013_05_28_drive_0000_sync, height: 384, width: 1408}
 adapt:
   lr: 0.0001
-  batch: {online: 1, target_replay: 2, source_replay: 2, mixed: 2}
+  batch: {target_replay: 2, source_replay: 2, mixed: 2}
   loss_weights: {depth_recon: 10, depth_smooth: 0.001, semantic_source: 1, semantic_mix: 1}
   trainable: {encoder: false, pose_encoder: true, depth_head: true, pose_head: true, semantic_head: true, instance_head: false}
   ema: {alpha: 0.99, modules: [semantic_head]}
