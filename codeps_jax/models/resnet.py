@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from typing import Sequence
-
 import flax.linen as nn
 import jax
 
@@ -158,9 +156,3 @@ class ResNet(nn.Module):
                 in_planes = planes * expansion
             features.append(y)
         return tuple(features)
-
-
-def stage_sizes(depth: int) -> Sequence[int]:
-    """Blocks per stage for a ResNet depth (e.g. (3, 4, 23, 3) for 101)."""
-    _check_depth(depth)
-    return STAGE_SIZES[depth]
