@@ -25,12 +25,8 @@ from codeps_jax.classes import IGNORE_LABEL, LABEL_DIVISOR, THING_IDS
 from codeps_jax.config import (AdaptConfig, ColorJitterConfig, EvalConfig, LossesConfig,
                                MixingConfig, PhotometricConfig, PretrainConfig)
 from codeps_jax.geometry import Intrinsics
-from codeps_jax.models.codeps import CoDEPSNet, pooled_features
+from codeps_jax.models.codeps import CoDEPSNet, normalize_imagenet, pooled_features
 from codeps_jax.state import TrainState, all_finite, ema_update, select_tree, trainable_subtree
-
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
-
 
 # ------------------------------------------------------------------------------------- helpers
 
@@ -49,10 +45,6 @@ def to_uint8(images: jax.Array) -> jax.Array:
 def intrinsics(k: jax.Array) -> Intrinsics:
     """float [..., 4] (fx, fy, cx, cy) -> Intrinsics with fields of shape [...]."""
     return Intrinsics(fx=k[..., 0], fy=k[..., 1], cx=k[..., 2], cy=k[..., 3])
-
-
-def _normalize(images: jax.Array) -> jax.Array:
-    return (images - jnp.asarray(IMAGENET_MEAN)) / jnp.asarray(IMAGENET_STD)
 
 
 def _jitter(key: jax.Array, triplets: jax.Array, s: ColorJitterConfig) -> jax.Array:
@@ -91,7 +83,7 @@ def photometric_and_smoothness(frames: jax.Array, depth: jax.Array, disp: jax.Ar
       (photometric [B], smoothness [B]).
     """
     if s.on_normalized:  # the release feeds ImageNet-normalised images to the loss
-        frames = _normalize(frames)
+        frames = normalize_imagenet(frames)
     target = frames[:, 1]
     neighbours = jnp.stack([frames[:, 0], frames[:, 2]], axis=1)
     pe = losses.photometric_loss(target, neighbours, depth, intrinsics(k), poses, key,
