@@ -88,9 +88,7 @@ def run_demo(out: Path, cache: Path, *, full: bool = False, config_path: str | N
         results[name] = metrics
         with open(out / name / "curve.jsonl") as f:
             curves[name] = [json.loads(line) for line in f]
-    report.write_metrics(out / "metrics.json", results)
-    report.write_table(out / "table.md", results)
-    report.plot_curve(curves, out / "curve.png")
+    report.write_report(out, results, curves)
     table = report.format_table(results)
     print(table)
     print(f"\ndemo finished in {time.perf_counter() - t0:.0f} s; report in {out} "

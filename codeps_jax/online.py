@@ -547,12 +547,10 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
                           for k in ("miou", "pq", "abs_rel")
                           if metrics[p] and metrics[p].get(k) is not None})
     tb.close()
-    report.write_metrics(out_dir / "metrics.json", metrics)
+    report.write_report(out_dir, {method: metrics}, {method: curve}, metrics=metrics)
     with open(out_dir / "curve.jsonl", "w") as f:
         for point in curve:
             f.write(json.dumps(point) + "\n")
-    report.write_table(out_dir / "table.md", {method: metrics})
-    report.plot_curve({method: curve}, out_dir / "curve.png")
     ds, n_total, n_adapt, hw_t = targets[-1]
     _write_pictures(out_dir, initial, ema, stats, ds, hw_t, n_adapt, n_total, predict_fn)
     save_model(out_dir / "adapted", {"params": ema, "batch_stats": stats}, architecture_of(net))

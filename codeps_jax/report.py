@@ -518,8 +518,9 @@ class TensorBoardLogger:
 def write_report(out_dir: str | os.PathLike, results: Mapping[str, Mapping[str, Any]],
                  curves: Mapping[str, Sequence[Mapping[str, Any]]],
                  strips: Mapping[str, np.ndarray] | np.ndarray | None = None,
-                 curve_keys: Sequence[str] = ("miou", "abs_rel")) -> dict[str, str]:
-    """Writes metrics.json (`results` as given), table.md, curve.png and the strips as PNGs.
+                 curve_keys: Sequence[str] = ("miou", "abs_rel"), *,
+                 metrics: Any = None) -> dict[str, str]:
+    """Writes metrics.json (`metrics`, else `results` as given), table.md, curve.png and the strips.
 
     Args:
       out_dir: the folder to write into (created).
@@ -527,6 +528,7 @@ def write_report(out_dir: str | os.PathLike, results: Mapping[str, Mapping[str, 
       curves: {method: per-frame running metrics} (see plot_curve).
       strips: optional uint8 RGB pictures: one array (-> strip.png) or {name: array} (-> strip_<name>.png).
       curve_keys: the metrics of curve.png.
+      metrics: what metrics.json holds, when not `results` (one run writes its own metrics object).
 
     Returns:
       {what: path} of the files written.
@@ -535,7 +537,7 @@ def write_report(out_dir: str | os.PathLike, results: Mapping[str, Mapping[str, 
     os.makedirs(out_dir, exist_ok=True)
     written = {"metrics": os.path.join(out_dir, "metrics.json"), "table": os.path.join(out_dir, "table.md"),
                "curve": os.path.join(out_dir, "curve.png")}
-    write_metrics(written["metrics"], results)
+    write_metrics(written["metrics"], results if metrics is None else metrics)
     write_table(written["table"], results)
     plot_curve(curves, written["curve"], keys=curve_keys)
     if strips is not None:

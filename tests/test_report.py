@@ -253,3 +253,15 @@ def test_write_report(tmp_path):
     assert metrics["codeps"]["protocol_2"]["miou"] is None and metrics["codeps"]["protocol_3"] is None
     assert "| codeps |" in open(written["table"], encoding="utf-8").read()
     assert cv2.imread(written["curve"]) is not None
+
+
+def test_write_report_of_one_run_writes_its_own_metrics_object(tmp_path):
+    """A run's folder holds its metrics object itself in metrics.json; the table still names it."""
+    run = RESULTS["codeps"]
+    curves = {"codeps": [{"frame": 0, "miou": 40.0, "abs_rel": 0.2}]}
+    written = report.write_report(tmp_path / "run", {"codeps": run}, curves, metrics=run)
+    report.write_metrics(tmp_path / "alone.json", run)
+    with open(written["metrics"], "rb") as got, open(tmp_path / "alone.json", "rb") as want:
+        assert got.read() == want.read()
+    assert "protocol_1" in json.loads(open(written["metrics"]).read())  # not {method: metrics}
+    assert "| codeps |" in open(written["table"], encoding="utf-8").read()
