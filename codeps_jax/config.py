@@ -97,7 +97,6 @@ class PretrainWeights:
     semantic: float = 1.0
     center: float = 20.0
     offset: float = 0.1
-    thing_mask: float = 0.5
     # Not in the paper: L1 of log depth against the source's true depth and L1 of the relative
     # poses against its true camera motion (sources that know them: the synthetic world).
     depth_supervised: float = 0.0
@@ -129,7 +128,8 @@ class AdaptWeights:
 
 @dataclasses.dataclass(frozen=True)
 class BatchComposition:
-    online: int = 1
+    """Replay samples per update, beside the one online frame (the step takes exactly one)."""
+
     target_replay: int = 2
     source_replay: int = 2
     mixed: int = 2
@@ -146,8 +146,9 @@ class TrainableConfig:
     semantic_head: bool = True
     instance_head: bool = False
 
-    def as_dict(self) -> dict[str, bool]:
-        return dataclasses.asdict(self)
+    def modules(self) -> tuple[str, ...]:
+        """The names of the trained modules, in field order (e.g. ("pose_encoder", ...))."""
+        return tuple(m for m, on in dataclasses.asdict(self).items() if on)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -275,7 +276,6 @@ class Config:
              self.replay_buffer.target_sampling in ("diversity", "random")),
             ("adapt.ema.alpha", 0.0 <= self.adapt.ema.alpha <= 1.0),
             ("adapt.adapt_fraction", 0.0 < self.adapt.adapt_fraction <= 1.0),
-            ("adapt.batch.online", self.adapt.batch.online == 1),
             ("adapt.batch.source_replay", self.adapt.batch.source_replay >= 0),
             ("adapt.batch.target_replay", self.adapt.batch.target_replay >= 0),
             ("adapt.batch.mixed",
