@@ -213,12 +213,17 @@ def test_photometric_loss_matches_a_monodepth2_reference(num_scales, downscale):
         assert float(np.max(np.abs(other - expected))) > 1e-3
 
 
-def test_photometric_loss_defaults_to_the_bilinear_pyramid_and_rejects_other_rules():
-    rng = np.random.default_rng(7)
+def _warp_inputs(seed):
+    """(target, neighbours, depth, T): smooth random frames, depths in [2, 20] m, random poses."""
+    rng = np.random.default_rng(seed)
     target = _smooth_images(rng, (B, H, W, 3))
     neighbours = _smooth_images(rng, (B, 2, H, W, 3))
     depth = rng.uniform(2.0, 20.0, size=(B, H, W, 1)).astype(np.float32)
-    T = _poses(rng)
+    return target, neighbours, depth, _poses(rng)
+
+
+def test_photometric_loss_defaults_to_the_bilinear_pyramid_and_rejects_other_rules():
+    target, neighbours, depth, T = _warp_inputs(7)
     key = jax.random.PRNGKey(3)
     default = _photometric(target, neighbours, depth, _camera(), T, key, num_scales=3)
     np.testing.assert_array_equal(default, _photometric(target, neighbours, depth, _camera(), T, key, num_scales=3,
@@ -228,11 +233,7 @@ def test_photometric_loss_defaults_to_the_bilinear_pyramid_and_rejects_other_rul
 
 
 def test_photometric_loss_jit_matches_eager_and_samples_are_independent():
-    rng = np.random.default_rng(5)
-    target = _smooth_images(rng, (B, H, W, 3))
-    neighbours = _smooth_images(rng, (B, 2, H, W, 3))
-    depth = rng.uniform(2.0, 20.0, size=(B, H, W, 1)).astype(np.float32)
-    T = _poses(rng)
+    target, neighbours, depth, T = _warp_inputs(5)
     key = jax.random.PRNGKey(2)
     # One scale keeps the op-by-op (eager) run short; the jitted shapes are shared with the test above.
     eager = losses.photometric_loss(target, neighbours, depth, _camera(), T, key, num_scales=1)
