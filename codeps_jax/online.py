@@ -27,9 +27,9 @@ from codeps_jax.checkpoint import architecture_of, save_model
 from codeps_jax.buffers import SourceBuffer, TargetBuffer, effective_capacity, rare_class_sample, random_sample
 from codeps_jax.classes import CLASS_NAMES, IGNORE_LABEL, NUM_CLASSES, THING_IDS
 from codeps_jax.config import Config, DataConfig, EvalConfig, StageConfig
-from codeps_jax.data.datasets import open_dataset
 from codeps_jax.data.sample import Sample, resize_sample
 from codeps_jax.errors import BadFrameError, CheckpointError, UserError
+from codeps_jax.feed import Resized, check_size, checked_sample, first_hw, intrinsics_array, open_data
 from codeps_jax.metrics import DepthAccumulator, PanopticAccumulator, SemanticAccumulator, depth_errors
 from codeps_jax.models.codeps import CoDEPSNet
 from codeps_jax.panoptic import instance_targets, panoptic_fusion, panoptic_labels
@@ -37,17 +37,6 @@ from codeps_jax.run_state import latest_run, load_run, save_run
 from codeps_jax.state import TrainState, create_train_state, make_optimizer
 
 log = logging.getLogger("codeps_jax")
-
-
-def open_data(cfg: DataConfig, cache_dir: str | None, *, stream: str | None = None) -> Any:
-    """The dataset or stream a DataConfig describes (`stream` overrides it with a folder/video)."""
-    if stream is not None:
-        kind = "video" if Path(stream).is_file() else "folder"
-        return open_dataset(kind, root=stream, hw=cfg.hw, intrinsics=cfg.intrinsics,
-                            domain=cfg.domain or "stream")
-    return open_dataset(cfg.kind, root=cfg.root, split=cfg.split, hw=cfg.hw, domain=cfg.domain,
-                        num_frames=cfg.num_frames, seed=cfg.seed, intrinsics=cfg.intrinsics,
-                        sequence=cfg.sequence, supersample=cfg.supersample, cache_dir=cache_dir)
 
 
 def panoptic_targets(sample: Sample, config: Config) -> dict[str, np.ndarray]:
@@ -90,16 +79,6 @@ def panoptic_ground_truth(config: Config) -> Callable[[np.ndarray, np.ndarray | 
     """:func:`gt_panoptic` with the config's `eval.panoptic_ground_truth` and its settings."""
     return functools.partial(gt_panoptic, ground_truth=config.eval.panoptic_ground_truth,
                              sigma=config.losses.instance_loss.sigma, post=config.eval)
-
-
-def _k_array(sample: Sample) -> np.ndarray:
-    return np.asarray(sample.intrinsics, np.float32)
-
-
-def check_size(hw: tuple[int, int], what: str) -> None:
-    if hw[0] % 32 or hw[1] % 32:
-        raise UserError(f"{what}: image size {hw[0]}x{hw[1]} must be a multiple of 32 in both "
-                        f"dimensions (set height/width in the config)")
 
 
 # --------------------------------------------------------------------------------- evaluation
@@ -268,7 +247,7 @@ def build_source_buffer(config: Config, source: Any, hw: tuple[int, int]) -> Sou
             continue
         if s.semantic is None:
             raise UserError(f"source sample {s.name!r} has no semantic labels")
-        buffer.add({"frames": s.frames, "intrinsics": _k_array(s), "semantic": s.semantic,
+        buffer.add({"frames": s.frames, "intrinsics": intrinsics_array(s), "semantic": s.semantic,
                     "semantic_weights": panoptic_targets(s, config)["semantic_weights"]}, domain=s.domain or "source")
     if len(buffer) == 0:
         raise UserError("the source buffer is empty: no usable source frame")
@@ -296,7 +275,7 @@ def assemble_batch(sample: Sample, target_buffer: TargetBuffer, source_buffer: S
     frame with target_valid 0.
     """
     nt, ns = config.adapt.batch.target_replay, config.adapt.batch.source_replay
-    k = _k_array(sample)
+    k = intrinsics_array(sample)
     batch = {"online": sample.frames, "online_k": k}
     t_idx = target_buffer.sample(nt) if nt else np.zeros(0, np.int64)
     tgt = target_buffer.get(t_idx) if len(t_idx) else {"frames": np.zeros((0,) + sample.frames.shape, np.uint8),
@@ -308,7 +287,7 @@ def assemble_batch(sample: Sample, target_buffer: TargetBuffer, source_buffer: S
                                        semantic=sem), sample.hw)
                   for f, kk, sem in zip(tgt["frames"], tgt["intrinsics"], labels)]
         tgt = {"frames": np.stack([r.frames for r in fitted]),
-               "intrinsics": np.stack([_k_array(r) for r in fitted]),
+               "intrinsics": np.stack([intrinsics_array(r) for r in fitted]),
                **({"semantic": np.stack([r.semantic for r in fitted])} if "semantic" in tgt else {})}
     pad = nt - len(t_idx)
     batch["target"] = np.concatenate([tgt["frames"], np.repeat(sample.frames[None], pad, 0)])
@@ -373,7 +352,7 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
         if n_total < 2:
             raise UserError(f"the target stream of stage {i} has {n_total} usable frames; "
                             f"at least 2 are needed")
-        hw = stage.target.hw or _first_hw(ds)
+        hw = stage.target.hw or first_hw(ds)
         check_size(hw, f"target of stage {i}")
         targets.append((ds, n_total, max(1, int(round(config.adapt.adapt_fraction * n_total))), hw))
     hw_buffer = targets[0][3]
@@ -390,7 +369,7 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
     if updates:
         if config.adapt.batch.source_replay:
             source = source if source is not None else open_data(config.source, cache)
-            hw_s = config.source.hw or _first_hw(source)
+            hw_s = config.source.hw or first_hw(source)
             check_size(hw_s, "source")
             source_buffer = build_source_buffer(config, source, hw_s)
         target_buffer = make_target_buffer(config, hw_buffer,
@@ -459,7 +438,7 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
                     position += 1
                     tag = int(offsets[stage_index]) + position
                     try:
-                        sample = _checked(resize_sample(ds[i], hw_t), i)
+                        sample = checked_sample(resize_sample(ds[i], hw_t), i)
                     except BadFrameError as e:
                         log.warning("skipping frame %d: %s", i, e)
                         skipped.append(str(e))
@@ -472,7 +451,7 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
                         if not out["accepted"]:
                             log.warning("frame %d: non-finite loss or gradient, update rejected", i)
                         buffered = resize_sample(sample, hw_buffer)
-                        item = {"frames": buffered.frames, "intrinsics": _k_array(buffered)}
+                        item = {"frames": buffered.frames, "intrinsics": intrinsics_array(buffered)}
                         if _ground_truth_mixing(config):
                             item["semantic"] = _target_labels(buffered)
                         target_buffer.maybe_add(item, out["features"], domain=sample.domain
@@ -506,7 +485,7 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
             finally:
                 bar.close()
             # Protocol 2 of this stage: the frozen adapted (EMA) model on the rest of its stream.
-            p2 = evaluate(net, state.ema_params, state.batch_stats, _Resized(ds, hw_t), config,
+            p2 = evaluate(net, state.ema_params, state.batch_stats, Resized(ds, hw_t), config,
                           indices=range(n_adapt, n_total), predict_fn=predict_fn,
                           desc=f"{method}: protocol 2", skipped=skipped)
             finished.append({"domain": stage.target.domain, "frames": n_total,
@@ -527,9 +506,9 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
     p3 = None
     if config.source_val.kind:
         val = source_val if source_val is not None else open_data(config.source_val, cache)
-        hw_v = config.source_val.hw or _first_hw(val)
+        hw_v = config.source_val.hw or first_hw(val)
         n_val = len(val) if config.eval.max_frames is None else min(len(val), config.eval.max_frames)
-        p3 = evaluate(net, ema, stats, _Resized(val, hw_v), config, indices=range(n_val),
+        p3 = evaluate(net, ema, stats, Resized(val, hw_v), config, indices=range(n_val),
                       predict_fn=predict_fn, desc=f"{method}: protocol 3")
     last = finished[-1]
     metrics = {
@@ -556,38 +535,6 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
     _write_pictures(out_dir, initial, ema, stats, ds, hw_t, n_adapt, n_total, predict_fn)
     save_model(out_dir / "adapted", {"params": ema, "batch_stats": stats}, architecture_of(net))
     return metrics
-
-
-def _checked(sample: Sample, index: int) -> Sample:
-    """Rejects frames whose float inputs are not finite (a BadFrameError, so the frame is skipped)."""
-    if not np.isfinite(np.asarray(sample.intrinsics, np.float64)).all():
-        raise BadFrameError(f"frame {index} ({sample.name}): non-finite intrinsics {sample.intrinsics}")
-    if sample.depth is not None and not np.isfinite(sample.depth).all():
-        raise BadFrameError(f"frame {index} ({sample.name}): non-finite values in the depth map")
-    return sample
-
-
-class _Resized:
-    """A dataset view that resizes each sample to a fixed feed size."""
-
-    def __init__(self, dataset, hw):
-        self.dataset, self.hw = dataset, hw
-
-    def __len__(self):
-        return len(self.dataset)
-
-    def __getitem__(self, i):
-        return resize_sample(self.dataset[i], self.hw)
-
-
-def _first_hw(dataset) -> tuple[int, int]:
-    for i in range(min(len(dataset), 10)):
-        try:
-            h, w = dataset[i].hw
-            return (h // 32 * 32, w // 32 * 32)
-        except BadFrameError:
-            continue
-    raise UserError("no readable frame among the first 10 of the stream")
 
 
 def _feature_dim(net, variables, hw) -> int:

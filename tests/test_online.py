@@ -8,9 +8,9 @@ import pytest
 from codeps_jax.buffers import SourceBuffer, item_nbytes
 from codeps_jax.config import from_dict
 from codeps_jax.data.sample import Sample
-from codeps_jax.errors import BadFrameError, UserError
-from codeps_jax.online import (ProtocolMetrics, _checked, assemble_batch, evaluate, exclude_ids,
-                               gt_panoptic, make_target_buffer, source_spec, target_spec)
+from codeps_jax.errors import UserError
+from codeps_jax.online import (ProtocolMetrics, assemble_batch, evaluate, exclude_ids, gt_panoptic,
+                               make_target_buffer, source_spec, target_spec)
 
 
 def _sample(rng, hw=(32, 96), k=(40.0, 40.0, 48.0, 16.0)):
@@ -96,16 +96,10 @@ def test_max_bytes_bounds_the_target_buffer():
         make_target_buffer(from_dict({"replay_buffer": {"max_bytes": 10}}), (32, 96), 8)
 
 
-def test_ground_truth_panoptic_and_frame_checks():
+def test_ground_truth_panoptic_and_excluded_classes():
     sem = np.array([[0, 11], [255, 11]], np.uint8)
     inst = np.array([[0, 11003], [0, 11004]], np.int32)
     np.testing.assert_array_equal(gt_panoptic(sem, inst), [[0, 11003], [255000, 11004]])
-    rng = np.random.default_rng(2)
-    good = _sample(rng)
-    assert _checked(good, 0) is good
-    bad = dataclasses.replace(good, depth=np.full(good.hw, np.nan, np.float32))
-    with pytest.raises(BadFrameError, match="depth"):
-        _checked(bad, 3)
     with pytest.raises(UserError, match="eval.exclude_classes"):
         exclude_ids(from_dict({"eval": {"exclude_classes": ["sky", "lava"]}}))
     assert exclude_ids(from_dict({"eval": {"exclude_classes": ["sky"]}})) == (8,)
