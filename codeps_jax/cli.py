@@ -221,7 +221,7 @@ def cmd_adapt(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    from codeps_jax import feed, online, report
+    from codeps_jax import evaluation, feed, report
 
     config = _load_config(args)
     out = _writable(args.out)
@@ -231,15 +231,15 @@ def cmd_evaluate(args) -> int:
     target = feed.open_data(config.target, config.cache_dir)
     hw = config.target.hw or feed.first_hw(target)
     feed.check_size(hw, "target")
-    p2 = online.evaluate(net, params, stats, feed.Resized(target, hw), config,
-                         desc="evaluate: target", skipped=skipped)
+    p2 = evaluation.evaluate(net, params, stats, feed.Resized(target, hw), config,
+                             desc="evaluate: target", skipped=skipped)
     p3 = None
     if config.source_val.kind:
         val = feed.open_data(config.source_val, config.cache_dir)
         hw_v = config.source_val.hw or feed.first_hw(val)
         n = len(val) if config.eval.max_frames is None else min(len(val), config.eval.max_frames)
-        p3 = online.evaluate(net, params, stats, feed.Resized(val, hw_v), config,
-                             indices=range(n), desc="evaluate: source val")
+        p3 = evaluation.evaluate(net, params, stats, feed.Resized(val, hw_v), config,
+                                 indices=range(n), desc="evaluate: source val")
     metrics = {"method": "evaluate", "checkpoint": str(args.checkpoint), "frames": len(target),
                "skipped_frames": len(skipped), "protocol_1": None, "protocol_2": p2,
                "protocol_3": p3}

@@ -9,8 +9,7 @@ from codeps_jax.buffers import SourceBuffer, item_nbytes
 from codeps_jax.config import from_dict
 from codeps_jax.data.sample import Sample
 from codeps_jax.errors import UserError
-from codeps_jax.online import (ProtocolMetrics, assemble_batch, evaluate, exclude_ids, gt_panoptic,
-                               make_target_buffer, source_spec, target_spec)
+from codeps_jax.online import assemble_batch, make_target_buffer, source_spec, target_spec
 
 
 def _sample(rng, hw=(32, 96), k=(40.0, 40.0, 48.0, 16.0)):
@@ -96,15 +95,6 @@ def test_max_bytes_bounds_the_target_buffer():
         make_target_buffer(from_dict({"replay_buffer": {"max_bytes": 10}}), (32, 96), 8)
 
 
-def test_ground_truth_panoptic_and_excluded_classes():
-    sem = np.array([[0, 11], [255, 11]], np.uint8)
-    inst = np.array([[0, 11003], [0, 11004]], np.int32)
-    np.testing.assert_array_equal(gt_panoptic(sem, inst), [[0, 11003], [255000, 11004]])
-    with pytest.raises(UserError, match="eval.exclude_classes"):
-        exclude_ids(from_dict({"eval": {"exclude_classes": ["sky", "lava"]}}))
-    assert exclude_ids(from_dict({"eval": {"exclude_classes": ["sky"]}})) == (8,)
-
-
 def test_ground_truth_mixing_carries_the_labels_of_the_frames_the_mixes_paste():
     """adapt.mixing.target_labels=ground_truth: the batch holds the online frame's labels and those
     of target-replay slot 0 (the two images the mixes cut from); the buffer keeps labels, fitted to
@@ -137,49 +127,3 @@ def test_ground_truth_mixing_carries_the_labels_of_the_frames_the_mixes_paste():
     assert "mix_ground_truth" not in assemble_batch(second, plain, _source(rng), from_dict({}))
     with pytest.raises(UserError, match="adapt.mixing.target_labels"):
         from_dict({"adapt": {"mixing": {"target_labels": "teacher"}}})
-
-
-def _numpy_release_abs_rel_rmse(pred, gt):
-    """The release's depth rule in numpy: gt > 0, lower medians, both maps clamped to [0.1, 80]."""
-    valid = gt > 0
-    g, p = gt[valid].astype(np.float64), pred[valid].astype(np.float64)
-    lower_median = lambda x: np.sort(x)[(x.size - 1) // 2]
-    p = p * lower_median(g) / lower_median(p)
-    g, p = np.clip(g, 0.1, 80.0), np.clip(p, 0.1, 80.0)
-    return np.mean(np.abs(g - p) / g), np.sqrt(np.mean((g - p) ** 2))
-
-
-def test_protocol_2_and_3_average_depth_over_the_labelled_frames_only():
-    rng = np.random.default_rng(7)
-    hw = (8, 12)
-    samples, preds = [], []
-    for i in range(5):
-        gt = rng.uniform(1.0, 90.0, hw).astype(np.float32)
-        gt[rng.random(hw) < 0.3] = 0.0
-        labelled = i in (1, 3)
-        samples.append(Sample(frames=rng.integers(0, 256, (3, *hw, 3), dtype=np.uint8),
-                              intrinsics=(10.0, 10.0, 6.0, 4.0), depth=gt,
-                              semantic=rng.integers(0, 14, hw).astype(np.uint8) if labelled else None))
-        preds.append({"depth": (gt + rng.uniform(0.5, 20.0, hw)).astype(np.float32),
-                      "semantic": rng.integers(0, 14, hw).astype(np.uint8),
-                      "panoptic": rng.integers(0, 14, hw).astype(np.int64) * 1000})
-    per_frame = [_numpy_release_abs_rel_rmse(p["depth"], s.depth) for p, s in zip(preds, samples)]
-    on_labelled = np.mean([per_frame[i] for i in (1, 3)], axis=0)
-    on_all = np.mean(per_frame, axis=0)
-    assert not np.allclose(on_labelled, on_all, rtol=1e-3)
-
-    config = from_dict({})
-    queue = iter(preds)
-    fake_predict = lambda params, stats, images: {k: v[None] for k, v in next(queue).items()}
-    p2 = evaluate(None, None, None, samples, config, predict_fn=fake_predict)
-    assert p2["frames"] == 5 and p2["labelled_frames"] == 2
-    np.testing.assert_allclose([p2["abs_rel"], p2["rmse"]], on_labelled, rtol=1e-5)
-
-    p1 = ProtocolMetrics(exclude_ids(config))  # protocol 1: every frame with depth
-    for p, s in zip(preds, samples):
-        p1.update(p, s)
-    result = p1.result()
-    np.testing.assert_allclose([result["abs_rel"], result["rmse"]], on_all, rtol=1e-5)
-    restored = ProtocolMetrics(depth_labelled_only=True)
-    restored.load_state_dict(p1.state_dict())
-    assert restored.result() == result
