@@ -32,7 +32,7 @@ from codeps_jax.data.sample import Sample
 from codeps_jax.models.codeps import CoDEPSNet
 from codeps_jax.models.conv import IMPLEMENTATIONS, conv_implementation
 from codeps_jax.evaluation import ProtocolMetrics
-from codeps_jax.online import assemble_batch, make_target_buffer, source_spec
+from codeps_jax.batches import assemble_batch, make_target_buffer, source_spec
 from codeps_jax.buffers import SourceBuffer
 from codeps_jax.state import create_train_state, make_optimizer
 

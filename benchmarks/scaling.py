@@ -46,7 +46,7 @@ from codeps_jax.classes import NUM_CLASSES
 from codeps_jax.config import Config, from_dict
 from codeps_jax.data.sample import Sample
 from codeps_jax.models.codeps import CoDEPSNet
-from codeps_jax.online import assemble_batch, make_target_buffer, source_spec, target_spec
+from codeps_jax.batches import assemble_batch, make_target_buffer, source_spec, target_spec
 from codeps_jax.state import create_train_state, make_optimizer
 
 SWEEPS = ("image", "replay", "buffer", "source")

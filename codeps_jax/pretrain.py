@@ -13,13 +13,13 @@ import numpy as np
 from tqdm import tqdm
 
 from codeps_jax import steps
+from codeps_jax.batches import panoptic_targets
 from codeps_jax.checkpoint import architecture_of, check_variables, save_model
 from codeps_jax.config import Config, dump_config
 from codeps_jax.errors import BadFrameError, UserError
 from codeps_jax.feed import check_size, open_data
 from codeps_jax.models.codeps import CoDEPSNet
 from codeps_jax.data.sample import resize_sample
-from codeps_jax.online import panoptic_targets
 from codeps_jax.state import create_train_state, make_optimizer
 
 log = logging.getLogger("codeps_jax")

@@ -1,15 +1,15 @@
-"""Host side of the online loop: fixed-shape batches with zero-weight slots, storage bounds, checks."""
+"""The host side of the training batches: fixed-shape batches with zero-weight slots, storage bounds."""
 
 import dataclasses
 
 import numpy as np
 import pytest
 
+from codeps_jax.batches import assemble_batch, make_target_buffer, source_spec, target_spec
 from codeps_jax.buffers import SourceBuffer, item_nbytes
 from codeps_jax.config import from_dict
 from codeps_jax.data.sample import Sample
 from codeps_jax.errors import UserError
-from codeps_jax.online import assemble_batch, make_target_buffer, source_spec, target_spec
 
 
 def _sample(rng, hw=(32, 96), k=(40.0, 40.0, 48.0, 16.0)):
