@@ -266,9 +266,9 @@ def _feature_dim(net, variables, hw) -> int:
 
 def _write_pictures(out_dir, initial, ema, stats, target, hw, n_adapt, n_total, predict_fn,
                     count=3) -> None:
-    """Depth colour maps, panoptic overlays and a before/after strip of frames of protocol 2."""
+    """Predictions of the initial and the adapted model on frames of protocol 2, as pictures."""
     picks = np.unique(np.linspace(n_adapt, n_total - 1, count).round().astype(int))
-    images, before, after = [], [], []
+    shown, images, before, after = [], [], [], []
     for i in picks:
         try:
             s = resize_sample(target[int(i)], hw)
@@ -277,11 +277,8 @@ def _write_pictures(out_dir, initial, ema, stats, target, hw, n_adapt, n_total, 
         img = s.frames[1]
         b = jax.device_get(predict_fn(initial["params"], initial["batch_stats"], img[None]))
         a = jax.device_get(predict_fn(ema, stats, img[None]))
+        shown.append(int(i))
         images.append(img)
         before.append({"depth": b["depth"][0], "panoptic": b["panoptic"][0]})
         after.append({"depth": a["depth"][0], "panoptic": a["panoptic"][0]})
-        report.save_png(out_dir / f"depth_{i:05d}.png", report.colorize_depth(a["depth"][0]))
-        report.save_png(out_dir / f"panoptic_{i:05d}.png",
-                        report.panoptic_overlay(img, a["panoptic"][0]))
-    if images:
-        report.save_png(out_dir / "before_after.png", report.before_after_strip(images, before, after))
+    report.write_pictures(out_dir, shown, images, before, after)

@@ -469,6 +469,28 @@ def before_after_strip(images: Sequence[np.ndarray], before: Sequence[Mapping[st
     return np.concatenate(parts, axis=0)
 
 
+def write_pictures(out_dir: str | os.PathLike, frames: Sequence[int], images: Sequence[np.ndarray],
+                   before: Sequence[Mapping[str, np.ndarray]],
+                   after: Sequence[Mapping[str, np.ndarray]]) -> None:
+    """Depth colour maps, panoptic overlays and a before/after strip of a run's frames.
+
+    Writes depth_<frame>.png (colorize_depth) and panoptic_<frame>.png (panoptic_overlay) of the
+    `after` predictions for each frame, and before_after.png (before_after_strip) of them all;
+    nothing when no frame is given.
+
+    Args:
+      out_dir: the folder to write into.
+      frames: N frame indices, the files' numbers (five digits).
+      images: N uint8 RGB frames [H, W, 3].
+      before, after: N dicts each with "depth" [H, W] metres and "panoptic" [H, W] int.
+    """
+    for i, image, preds in zip(frames, images, after):
+        save_png(os.path.join(out_dir, f"depth_{i:05d}.png"), colorize_depth(preds["depth"]))
+        save_png(os.path.join(out_dir, f"panoptic_{i:05d}.png"), panoptic_overlay(image, preds["panoptic"]))
+    if images:
+        save_png(os.path.join(out_dir, "before_after.png"), before_after_strip(images, before, after))
+
+
 def contact_sheet(seq: dict, frames: tuple[int, ...] | None = None) -> np.ndarray:
     """A grid (rows: frames; columns: RGB, depth, semantics, instances) of a synthetic sequence.
 

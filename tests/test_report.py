@@ -229,6 +229,28 @@ def test_save_png_round_trip(tmp_path):
         report.save_png(tmp_path / "bad.png", rgb.astype(np.float32))
 
 
+def test_write_pictures_names_the_files_by_frame(tmp_path):
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 256, (16, 24, 3), dtype=np.uint8) for _ in range(2)]
+    depth = np.tile(np.linspace(1, 20, 24, dtype=np.float32), (16, 1))
+    before = [{"depth": depth, "panoptic": _two_cars()}] * 2
+    after = [{"depth": depth * (i + 2), "panoptic": _two_cars()} for i in range(2)]
+    report.write_pictures(tmp_path, [7, 123], images, before, after)
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == ["before_after.png", "depth_00007.png", "depth_00123.png",
+                     "panoptic_00007.png", "panoptic_00123.png"]
+    read = lambda name: cv2.cvtColor(cv2.imread(str(tmp_path / name)), cv2.COLOR_BGR2RGB)
+    np.testing.assert_array_equal(read("depth_00123.png"), report.colorize_depth(after[1]["depth"]))
+    np.testing.assert_array_equal(read("panoptic_00007.png"),
+                                  report.panoptic_overlay(images[0], after[0]["panoptic"]))
+    np.testing.assert_array_equal(read("before_after.png"),
+                                  report.before_after_strip(images, before, after))
+    empty = tmp_path / "none"
+    empty.mkdir()
+    report.write_pictures(empty, [], [], [], [])
+    assert not any(empty.iterdir())
+
+
 def _read_events(path):
     from tensorboardX.proto import event_pb2
 
