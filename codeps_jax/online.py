@@ -1,8 +1,9 @@
 """The online loop: stream -> protocol-1 metrics -> one adaptation step -> buffers -> checkpoints.
 
 Then protocol 2 (the frozen adapted model on the last 30 % of the stream) and protocol 3 (the
-adapted model on the source validation split). Host-side work (buffers, metrics, files) lives here
-and nowhere in the jitted core.
+adapted model on the source validation split). The host-side work it drives lives beside it,
+nowhere in the jitted core: frames in feed.py, buffers and batches in batches.py, the protocols'
+metrics in evaluation.py, files in report.py.
 """
 
 from __future__ import annotations
@@ -13,14 +14,17 @@ import logging
 import signal
 import time
 from pathlib import Path
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 from tqdm import tqdm
 
 from codeps_jax import report, steps
 from codeps_jax.batches import assemble_batch, build_source_buffer, make_target_buffer, target_item
+from codeps_jax.buffers import SourceBuffer, TargetBuffer
 from codeps_jax.checkpoint import architecture_of, save_model
 from codeps_jax.config import Config, StageConfig
 from codeps_jax.data.sample import resize_sample
@@ -29,7 +33,7 @@ from codeps_jax.evaluation import ProtocolMetrics, evaluate, exclude_ids, make_p
 from codeps_jax.feed import Resized, check_size, checked_sample, first_hw, open_data
 from codeps_jax.models.codeps import CoDEPSNet
 from codeps_jax.run_state import latest_run, load_run, save_run
-from codeps_jax.state import create_train_state, make_optimizer
+from codeps_jax.state import TrainState, create_train_state, make_optimizer
 
 log = logging.getLogger("codeps_jax")
 
@@ -39,6 +43,71 @@ log = logging.getLogger("codeps_jax")
 
 class _Stop(Exception):
     """Raised inside the stream loop after SIGTERM/SIGINT, once the checkpoint is written."""
+
+
+class _CaughtSignals:
+    """Within the block SIGTERM and SIGINT only record their number (`received`), so that the loop
+    can write a checkpoint and stop; the previous handlers come back on exit."""
+
+    def __enter__(self) -> "_CaughtSignals":
+        self.received = None
+        self._previous = {s: signal.signal(s, self._record) for s in (signal.SIGTERM, signal.SIGINT)}
+        return self
+
+    def _record(self, signum, _frame) -> None:
+        self.received = signum
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
+class _StageStream(NamedTuple):
+    """One stage's target stream: the dataset, its usable frames, how many are adapted on
+    (protocol 1; the rest are protocol 2's) and the feed size."""
+
+    dataset: Any
+    frames: int
+    adapt_frames: int
+    hw: tuple[int, int]
+
+
+@dataclasses.dataclass
+class _Run:
+    """Everything an online run carries from frame to frame, and what its checkpoints hold.
+
+    Attributes:
+      config, net, method: what runs; `stages` and `streams` its target domains in order.
+      predict_fn: the jitted frozen-model prediction; `initial`: the variables it started from.
+      tx, state: the optimiser and the train state (its RNG key included).
+      source_buffer, target_buffer: the replay buffers (None without updates / source replay).
+      new_metrics: a fresh protocol-1 accumulator; `p1` the current stage's.
+      curve, skipped, finished: per-frame points, skipped frames' reasons, finished stages' results.
+      stage_index, position: where the run is: stage and frames consumed within it.
+      ckpt_root, n_frames, offsets: checkpoint folder, frames of all stages, global frame tags.
+    """
+
+    config: Config
+    net: CoDEPSNet
+    method: str
+    stages: tuple[StageConfig, ...]
+    streams: list[_StageStream]
+    predict_fn: Callable
+    initial: dict
+    tx: optax.GradientTransformation
+    state: TrainState
+    source_buffer: SourceBuffer | None
+    target_buffer: TargetBuffer | None
+    new_metrics: Callable[[], ProtocolMetrics]
+    p1: ProtocolMetrics
+    ckpt_root: Path
+    n_frames: int
+    offsets: np.ndarray
+    curve: list = dataclasses.field(default_factory=list)
+    skipped: list = dataclasses.field(default_factory=list)
+    finished: list = dataclasses.field(default_factory=list)
+    stage_index: int = 0
+    position: int = 0
 
 
 def _stages(config: Config) -> tuple[StageConfig, ...]:
@@ -62,14 +131,34 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    method = method or config.method
-    cache = config.cache_dir
     stages = _stages(config)
     if stream is not None and len(stages) > 1:
         raise UserError("--stream replaces the target of a single-stage run; the config has stages")
-    targets = []
+    streams = _open_streams(config, stages, target, stream, max_frames)
+    run = _start_run(config, net, variables, method or config.method, stages, streams, source,
+                     out_dir / "checkpoints")
+    if resume:
+        _restore(run)
+    with _CaughtSignals() as signals:
+        tb = report.TensorBoardLogger(out_dir / "tensorboard")
+        try:
+            while run.stage_index < len(stages):
+                _adapt_stage(run, tb, signals, show_progress)
+        except _Stop:
+            log.warning("stopped by signal %s; resume with --resume", signals.received)
+            raise UserError(f"interrupted; checkpoint saved in {run.ckpt_root} "
+                            f"(continue with --resume)") from None
+    metrics = _run_metrics(run, _protocol_3(run, source_val))
+    _write_outputs(out_dir, run, metrics, tb)
+    return metrics
+
+
+def _open_streams(config: Config, stages: tuple[StageConfig, ...], target, stream: str | None,
+                  max_frames: int | None) -> list[_StageStream]:
+    """Each stage's target stream (`target` replaces the first, `stream` each), sizes checked."""
+    streams = []
     for i, stage in enumerate(stages):
-        ds = target if (target is not None and i == 0) else open_data(stage.target, cache,
+        ds = target if (target is not None and i == 0) else open_data(stage.target, config.cache_dir,
                                                                       stream=stream)
         n_total = len(ds) if max_frames is None else min(len(ds), max_frames)
         if n_total < 2:
@@ -77,163 +166,188 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
                             f"at least 2 are needed")
         hw = stage.target.hw or first_hw(ds)
         check_size(hw, f"target of stage {i}")
-        targets.append((ds, n_total, max(1, int(round(config.adapt.adapt_fraction * n_total))), hw))
-    hw_buffer = targets[0][3]
+        streams.append(_StageStream(ds, n_total,
+                                    max(1, int(round(config.adapt.adapt_fraction * n_total))), hw))
+    return streams
 
+
+def _start_run(config: Config, net: CoDEPSNet, variables: dict, method: str,
+               stages: tuple[StageConfig, ...], streams: list[_StageStream], source,
+               ckpt_root: Path) -> _Run:
+    """The run at its first frame: a fresh train state, the source buffer filled, the target
+    buffer (at the first stage's size) empty."""
+    hw_buffer = streams[0].hw
     predict_fn = make_predict(net, config)
     initial = jax.tree.map(jnp.copy, variables)
-    updates = config.adapt.updates
-    trainable = config.adapt.trainable.modules()
     tx = make_optimizer(config.adapt.lr)
-    state = create_train_state(variables, tx=tx, trainable=trainable,
+    state = create_train_state(variables, tx=tx, trainable=config.adapt.trainable.modules(),
                                key=jax.random.PRNGKey(config.seed),
                                motion_window=config.adapt.motion_gate.window)
     source_buffer = target_buffer = None
-    if updates:
+    if config.adapt.updates:
         if config.adapt.batch.source_replay:
-            source = source if source is not None else open_data(config.source, cache)
+            source = source if source is not None else open_data(config.source, config.cache_dir)
             hw_s = config.source.hw or first_hw(source)
             check_size(hw_s, "source")
             source_buffer = build_source_buffer(config, source, hw_s)
         target_buffer = make_target_buffer(config, hw_buffer,
                                            int(_feature_dim(net, variables, hw_buffer)))
-
     exclude = exclude_ids(config)
     new_metrics = lambda: ProtocolMetrics(exclude, config.eval.min_depth, config.eval.max_depth,
                                           panoptic_gt=panoptic_ground_truth(config))
-    p1 = new_metrics()
-    curve: list[dict] = []
-    skipped: list[str] = []
-    finished: list[dict] = []  # per-stage results of the stages already done
-    stage_index, position = 0, 0
-    ckpt_root = out_dir / "checkpoints"
-    n_frames = sum(t[1] for t in targets)
-    if resume:
-        path = latest_run(ckpt_root)
-        if path is None:
-            log.info("no checkpoint under %s: starting from the beginning", ckpt_root)
-        else:
-            state, host = load_run(path, state)
-            if host.get("method") != method or host.get("n_frames") != n_frames:
-                raise CheckpointError(f"checkpoint {path} belongs to another run "
-                                      f"(method {host.get('method')!r}, {host.get('n_frames')} frames)")
-            stage_index, position = int(host["stage"]), int(host["position"])
-            p1.load_state_dict(host["p1"])
-            curve, skipped, finished = host["curve"], host["skipped"], host["finished"]
-            if source_buffer is not None:
-                source_buffer.load_state_dict(host["source_buffer"])
-            if target_buffer is not None:
-                target_buffer.load_state_dict(host["target_buffer"])
-            log.info("resumed from %s at stage %d, frame %d", path, stage_index, position)
+    return _Run(config=config, net=net, method=method, stages=stages, streams=streams,
+                predict_fn=predict_fn, initial=initial, tx=tx, state=state,
+                source_buffer=source_buffer, target_buffer=target_buffer, new_metrics=new_metrics,
+                p1=new_metrics(), ckpt_root=ckpt_root, n_frames=sum(t.frames for t in streams),
+                offsets=np.cumsum([0] + [t.adapt_frames for t in streams]))  # global frame tags
 
-    def checkpoint(stage: int, frame: int, tag: int) -> None:
-        host = {"method": method, "n_frames": n_frames, "stage": stage, "position": frame,
-                "p1": p1.state_dict(), "curve": curve, "skipped": skipped, "finished": finished}
-        if source_buffer is not None:
-            host["source_buffer"] = source_buffer.state_dict()
-        if target_buffer is not None:
-            host["target_buffer"] = target_buffer.state_dict()
-        save_run(ckpt_root, tag, state, host, keep=config.adapt.keep_checkpoints)
 
-    stop = {"signal": None}
+def _restore(run: _Run) -> None:
+    """Continues from the newest checkpoint under `run.ckpt_root`, if there is one."""
+    path = latest_run(run.ckpt_root)
+    if path is None:
+        log.info("no checkpoint under %s: starting from the beginning", run.ckpt_root)
+        return
+    run.state, host = load_run(path, run.state)
+    if host.get("method") != run.method or host.get("n_frames") != run.n_frames:
+        raise CheckpointError(f"checkpoint {path} belongs to another run "
+                              f"(method {host.get('method')!r}, {host.get('n_frames')} frames)")
+    run.stage_index, run.position = int(host["stage"]), int(host["position"])
+    run.p1.load_state_dict(host["p1"])
+    run.curve, run.skipped, run.finished = host["curve"], host["skipped"], host["finished"]
+    if run.source_buffer is not None:
+        run.source_buffer.load_state_dict(host["source_buffer"])
+    if run.target_buffer is not None:
+        run.target_buffer.load_state_dict(host["target_buffer"])
+    log.info("resumed from %s at stage %d, frame %d", path, run.stage_index, run.position)
 
-    def on_signal(signum, _frame):
-        stop["signal"] = signum
 
-    old_handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
-    tb = report.TensorBoardLogger(out_dir / "tensorboard")
-    offsets = np.cumsum([0] + [t[2] for t in targets])  # global frame tags across stages
+def _checkpoint(run: _Run, stage: int, frame: int, tag: int) -> None:
+    """Saves the whole online state as at `frame` of `stage` (checkpoint number `tag`)."""
+    host = {"method": run.method, "n_frames": run.n_frames, "stage": stage, "position": frame,
+            "p1": run.p1.state_dict(), "curve": run.curve, "skipped": run.skipped,
+            "finished": run.finished}
+    if run.source_buffer is not None:
+        host["source_buffer"] = run.source_buffer.state_dict()
+    if run.target_buffer is not None:
+        host["target_buffer"] = run.target_buffer.state_dict()
+    save_run(run.ckpt_root, tag, run.state, host, keep=run.config.adapt.keep_checkpoints)
+
+
+def _adapt_stage(run: _Run, tb: report.TensorBoardLogger, signals: _CaughtSignals,
+                 show_progress: bool) -> None:
+    """The current stage from `run.position` on: its stream's adapted part frame by frame, then
+    protocol 2 on the rest; the run moves on to the next stage (checkpointed at its start)."""
+    config, method, n_stages = run.config, run.method, len(run.stages)
+    ds, n_total, n_adapt, hw_t = run.streams[run.stage_index]
+    stage = run.stages[run.stage_index]
+    stage_adapt = dataclasses.replace(
+        config.adapt, ema=dataclasses.replace(config.adapt.ema, alpha=stage.ema_alpha))
+    step_fn = (steps.make_adapt_step(run.net, run.tx, stage_adapt, config.losses, config.eval)
+               if config.adapt.updates else None)
+    bar = tqdm(total=n_adapt, initial=run.position, desc=f"{method}: adapt"
+               + (f" (stage {run.stage_index + 1}/{n_stages})" if n_stages > 1 else ""),
+               dynamic_ncols=True, disable=not show_progress)
+    t0, done_here = time.perf_counter(), 0
     try:
-        while stage_index < len(stages):
-            ds, n_total, n_adapt, hw_t = targets[stage_index]
-            stage = stages[stage_index]
-            stage_adapt = dataclasses.replace(
-                config.adapt, ema=dataclasses.replace(config.adapt.ema, alpha=stage.ema_alpha))
-            step_fn = (steps.make_adapt_step(net, tx, stage_adapt, config.losses, config.eval)
-                       if updates else None)
-            bar = tqdm(total=n_adapt, initial=position, desc=f"{method}: adapt"
-                       + (f" (stage {stage_index + 1}/{len(stages)})" if len(stages) > 1 else ""),
-                       dynamic_ncols=True, disable=not show_progress)
-            t0, done_here = time.perf_counter(), 0
-            try:
-                while position < n_adapt:
-                    i = position
-                    position += 1
-                    tag = int(offsets[stage_index]) + position
-                    try:
-                        sample = checked_sample(resize_sample(ds[i], hw_t), i)
-                    except BadFrameError as e:
-                        log.warning("skipping frame %d: %s", i, e)
-                        skipped.append(str(e))
-                        bar.update(1)
-                        continue
-                    if updates:
-                        batch = assemble_batch(sample, target_buffer, source_buffer, config)
-                        state, out = step_fn(state, batch)
-                        out = jax.device_get(out)
-                        if not out["accepted"]:
-                            log.warning("frame %d: non-finite loss or gradient, update rejected", i)
-                        item = target_item(sample, hw_buffer, config)
-                        target_buffer.maybe_add(item, out["features"], domain=sample.domain
-                                                or stage.target.domain or "target")
-                    else:
-                        out = jax.device_get(predict_fn(state.ema_params, state.batch_stats,
-                                                        sample.frames[1][None]))
-                        out = {k: v[0] for k, v in out.items()}
-                    p1.update(out, sample)
-                    done_here += 1
-                    point = {"frame": i, **{k: p1.result().get(k) for k in ("miou", "pq", "abs_rel")}}
-                    if len(stages) > 1:
-                        point["stage"] = stage_index
-                    if updates:
-                        point.update(loss=float(out["loss"]), gated=bool(out["gated"]),
-                                     buffer=len(target_buffer))
-                        if i % config.adapt.log_every == 0:
-                            tb.scalars(tag, {k: float(out[k]) for k in
-                                             ("loss", "photometric", "ce_source", "ce_mix")})
-                            fps = done_here / max(time.perf_counter() - t0, 1e-9)
-                            bar.set_postfix(fps=f"{fps:.2f}", loss=f"{float(out['loss']):.3f}",
-                                            buf=len(target_buffer))
-                    curve.append(point)
-                    bar.update(1)
-                    # one save per frame: a signal at a scheduled frame reuses that checkpoint
-                    if (position % config.adapt.checkpoint_every == 0 or position == n_adapt
-                            or stop["signal"] is not None):
-                        checkpoint(stage_index, position, tag)
-                    if stop["signal"] is not None:
-                        raise _Stop()
-            finally:
-                bar.close()
-            # Protocol 2 of this stage: the frozen adapted (EMA) model on the rest of its stream.
-            p2 = evaluate(net, state.ema_params, state.batch_stats, Resized(ds, hw_t), config,
-                          indices=range(n_adapt, n_total), predict_fn=predict_fn,
-                          desc=f"{method}: protocol 2", skipped=skipped)
-            finished.append({"domain": stage.target.domain, "frames": n_total,
-                             "protocol_1": p1.result(), "protocol_2": p2})
-            stage_index, position = stage_index + 1, 0
-            p1 = new_metrics()
-            if stage_index < len(stages):
-                checkpoint(stage_index, 0, int(offsets[stage_index]))
-    except _Stop:
-        log.warning("stopped by signal %s; resume with --resume", stop["signal"])
-        raise UserError(f"interrupted; checkpoint saved in {ckpt_root} (continue with --resume)") from None
+        while run.position < n_adapt:
+            i = run.position
+            run.position += 1
+            tag = int(run.offsets[run.stage_index]) + run.position
+            out = _online_frame(run, step_fn, stage, i)
+            if out is None:  # a bad frame, skipped
+                bar.update(1)
+                continue
+            done_here += 1
+            _record_frame(run, out, i, tag, tb, bar, done_here, t0)
+            bar.update(1)
+            # one save per frame: a signal at a scheduled frame reuses that checkpoint
+            if (run.position % config.adapt.checkpoint_every == 0 or run.position == n_adapt
+                    or signals.received is not None):
+                _checkpoint(run, run.stage_index, run.position, tag)
+            if signals.received is not None:
+                raise _Stop()
     finally:
-        for sig, handler in old_handlers.items():
-            signal.signal(sig, handler)
+        bar.close()
+    # Protocol 2 of this stage: the frozen adapted (EMA) model on the rest of its stream.
+    p2 = evaluate(run.net, run.state.ema_params, run.state.batch_stats, Resized(ds, hw_t), config,
+                  indices=range(n_adapt, n_total), predict_fn=run.predict_fn,
+                  desc=f"{method}: protocol 2", skipped=run.skipped)
+    run.finished.append({"domain": stage.target.domain, "frames": n_total,
+                         "protocol_1": run.p1.result(), "protocol_2": p2})
+    run.stage_index, run.position = run.stage_index + 1, 0
+    run.p1 = run.new_metrics()
+    if run.stage_index < n_stages:
+        _checkpoint(run, run.stage_index, 0, int(run.offsets[run.stage_index]))
 
-    ema, stats = state.ema_params, state.batch_stats
-    # Protocol 3: the adapted model on the source validation split.
-    p3 = None
-    if config.source_val.kind:
-        val = source_val if source_val is not None else open_data(config.source_val, cache)
-        hw_v = config.source_val.hw or first_hw(val)
-        n_val = len(val) if config.eval.max_frames is None else min(len(val), config.eval.max_frames)
-        p3 = evaluate(net, ema, stats, Resized(val, hw_v), config, indices=range(n_val),
-                      predict_fn=predict_fn, desc=f"{method}: protocol 3")
-    last = finished[-1]
+
+def _online_frame(run: _Run, step_fn: Callable | None, stage: StageConfig, i: int) -> dict | None:
+    """Frame `i` of the current stage: one adaptation step (or the frozen model's prediction),
+    the target buffer's admission, protocol 1. Returns the step's host outputs; None when the
+    frame cannot be used (recorded in `run.skipped`)."""
+    ds, hw_t = run.streams[run.stage_index].dataset, run.streams[run.stage_index].hw
+    try:
+        sample = checked_sample(resize_sample(ds[i], hw_t), i)
+    except BadFrameError as e:
+        log.warning("skipping frame %d: %s", i, e)
+        run.skipped.append(str(e))
+        return None
+    if run.config.adapt.updates:
+        batch = assemble_batch(sample, run.target_buffer, run.source_buffer, run.config)
+        run.state, out = step_fn(run.state, batch)
+        out = jax.device_get(out)
+        if not out["accepted"]:
+            log.warning("frame %d: non-finite loss or gradient, update rejected", i)
+        item = target_item(sample, run.streams[0].hw, run.config)  # at the first stage's size
+        run.target_buffer.maybe_add(item, out["features"], domain=sample.domain
+                                    or stage.target.domain or "target")
+    else:
+        out = jax.device_get(run.predict_fn(run.state.ema_params, run.state.batch_stats,
+                                            sample.frames[1][None]))
+        out = {k: v[0] for k, v in out.items()}
+    run.p1.update(out, sample)
+    return out
+
+
+def _record_frame(run: _Run, out: dict, i: int, tag: int, tb: report.TensorBoardLogger, bar,
+                  done_here: int, t0: float) -> None:
+    """The frame's point on the curve (running protocol-1 metrics, the loss) and its logs (the
+    progress bar shows the frames per second of the `done_here` frames since `t0`)."""
+    point = {"frame": i, **{k: run.p1.result().get(k) for k in ("miou", "pq", "abs_rel")}}
+    if len(run.stages) > 1:
+        point["stage"] = run.stage_index
+    if run.config.adapt.updates:
+        point.update(loss=float(out["loss"]), gated=bool(out["gated"]),
+                     buffer=len(run.target_buffer))
+        if i % run.config.adapt.log_every == 0:
+            tb.scalars(tag, {k: float(out[k]) for k in
+                             ("loss", "photometric", "ce_source", "ce_mix")})
+            fps = done_here / max(time.perf_counter() - t0, 1e-9)
+            bar.set_postfix(fps=f"{fps:.2f}", loss=f"{float(out['loss']):.3f}",
+                            buf=len(run.target_buffer))
+    run.curve.append(point)
+
+
+def _protocol_3(run: _Run, source_val) -> dict | None:
+    """Protocol 3: the adapted (EMA) model on the source validation split (None without one)."""
+    config = run.config
+    if not config.source_val.kind:
+        return None
+    val = source_val if source_val is not None else open_data(config.source_val, config.cache_dir)
+    hw_v = config.source_val.hw or first_hw(val)
+    n_val = len(val) if config.eval.max_frames is None else min(len(val), config.eval.max_frames)
+    return evaluate(run.net, run.state.ema_params, run.state.batch_stats, Resized(val, hw_v),
+                    config, indices=range(n_val), predict_fn=run.predict_fn,
+                    desc=f"{run.method}: protocol 3")
+
+
+def _run_metrics(run: _Run, p3: dict | None) -> dict:
+    """The metrics object of the run: the last stage's protocols 1 and 2, protocol 3, buffers."""
+    last = run.finished[-1]
+    source_buffer, target_buffer = run.source_buffer, run.target_buffer
     metrics = {
-        "method": method, "frames": n_frames, "skipped_frames": len(skipped),
-        "rejected_updates": int(state.rejected),
+        "method": run.method, "frames": run.n_frames, "skipped_frames": len(run.skipped),
+        "rejected_updates": int(run.state.rejected),
         "protocol_1": last["protocol_1"], "protocol_2": last["protocol_2"], "protocol_3": p3,
         "buffer_bytes": {"source": source_buffer.nbytes if source_buffer else 0,
                          "target": target_buffer.nbytes if target_buffer else 0},
@@ -241,20 +355,27 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
     }
     if target_buffer is not None:
         metrics["target_buffer_domains"] = target_buffer.domain_counts()
-    if len(stages) > 1:
-        metrics["stages"] = finished
-    tb.scalars(n_frames, {f"{p}/{k}": metrics[p][k] for p in ("protocol_1", "protocol_2", "protocol_3")
-                          for k in ("miou", "pq", "abs_rel")
-                          if metrics[p] and metrics[p].get(k) is not None})
-    tb.close()
-    report.write_report(out_dir, {method: metrics}, {method: curve}, metrics=metrics)
-    with open(out_dir / "curve.jsonl", "w") as f:
-        for point in curve:
-            f.write(json.dumps(point) + "\n")
-    ds, n_total, n_adapt, hw_t = targets[-1]
-    _write_pictures(out_dir, initial, ema, stats, ds, hw_t, n_adapt, n_total, predict_fn)
-    save_model(out_dir / "adapted", {"params": ema, "batch_stats": stats}, architecture_of(net))
+    if len(run.stages) > 1:
+        metrics["stages"] = run.finished
     return metrics
+
+
+def _write_outputs(out_dir: Path, run: _Run, metrics: dict, tb: report.TensorBoardLogger) -> None:
+    """metrics.json, table.md, curve.png, curve.jsonl, the last TensorBoard scalars, pictures of
+    the last stage's protocol-2 frames and the adapted (EMA) model."""
+    ema, stats = run.state.ema_params, run.state.batch_stats
+    tb.scalars(run.n_frames, {f"{p}/{k}": metrics[p][k]
+                              for p in ("protocol_1", "protocol_2", "protocol_3")
+                              for k in ("miou", "pq", "abs_rel")
+                              if metrics[p] and metrics[p].get(k) is not None})
+    tb.close()
+    report.write_report(out_dir, {run.method: metrics}, {run.method: run.curve}, metrics=metrics)
+    with open(out_dir / "curve.jsonl", "w") as f:
+        for point in run.curve:
+            f.write(json.dumps(point) + "\n")
+    ds, n_total, n_adapt, hw_t = run.streams[-1]
+    _write_pictures(out_dir, run.initial, ema, stats, ds, hw_t, n_adapt, n_total, run.predict_fn)
+    save_model(out_dir / "adapted", {"params": ema, "batch_stats": stats}, architecture_of(run.net))
 
 
 def _feature_dim(net, variables, hw) -> int:
