@@ -37,7 +37,8 @@ from codeps_jax.buffers import SourceBuffer
 from codeps_jax.state import create_train_state, make_optimizer
 
 
-def _pair(text):
+def parse_hw(text):
+    """"H,W" -> (H, W), for the size arguments."""
     h, w = (int(v) for v in text.split(","))
     return h, w
 
@@ -131,8 +132,8 @@ def breakdown(net, variables, batch, adapt, iters):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--target-size", type=_pair, default=(96, 352))
-    ap.add_argument("--source-size", type=_pair, default=(128, 256))
+    ap.add_argument("--target-size", type=parse_hw, default=(96, 352))
+    ap.add_argument("--source-size", type=parse_hw, default=(128, 256))
     ap.add_argument("--encoder", type=int, default=101)
     ap.add_argument("--iters", type=int, default=7, help="timed frames after warm-up (>= 5)")
     ap.add_argument("--no-breakdown", action="store_true")

@@ -38,7 +38,7 @@ import numpy as np
 
 # Run as a script, this file's folder is sys.path[0]: the per-frame benchmark's helpers are
 # imported from it, not copied.
-from adapt_step import _pair, commit, peak_rss_gb, write_json
+from adapt_step import commit, parse_hw, peak_rss_gb, write_json
 
 from codeps_jax import steps
 from codeps_jax.buffers import SourceBuffer, TargetBuffer, rare_class_sample
@@ -58,7 +58,7 @@ FEATURE_DIM = 2048  # ResNet-50/101 pooled features, as the paper's target buffe
 
 def _sizes(text: str) -> list[tuple[int, int]]:
     """'32,64;64,128' -> [(32, 64), (64, 128)]."""
-    return [_pair(t) for t in text.split(";") if t]
+    return [parse_hw(t) for t in text.split(";") if t]
 
 
 def _ints(text: str) -> list[int]:
@@ -318,7 +318,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--encoder", type=int, default=101, help="ResNet depth of the image/replay sweeps")
     ap.add_argument("--image-sizes", type=_sizes, default=_sizes("96,352;192,704;384,1408"),
                     help="'H,W;H,W;...' (multiples of 32)")
-    ap.add_argument("--replay-size", type=_pair, default=None,
+    ap.add_argument("--replay-size", type=parse_hw, default=None,
                     help="H,W of the replay sweep (default: the first image size)")
     ap.add_argument("--replay-counts", type=_counts, default=_counts("0:0,1:1,2:2,4:4"),
                     help="'nt:ns,...' target_replay:source_replay pairs")

@@ -29,7 +29,7 @@ from codeps_jax.errors import BadFrameError, UserError
 
 __all__ = [
     "CityscapesDataset", "Kitti360Stream", "SemKittiDvpsDataset", "read_image", "read_png16",
-    "resize_image", "resize_labels", "rescale_intrinsics", "class_pixel_counts",
+    "resize_image", "resize_labels", "rescale_intrinsics", "class_pixel_counts", "check_hw",
 ]
 
 _PNG_END = b"IEND\xaeB`\x82"
@@ -81,7 +81,8 @@ def read_png16(path: str, *, dtypes=(np.uint8, np.uint16)) -> np.ndarray:
     return img
 
 
-def _check_hw(hw):
+def check_hw(hw):
+    """`hw` as a (H, W) pair of positive ints (None stays None); a UserError on anything else."""
     if hw is None:
         return None
     try:
@@ -181,7 +182,7 @@ class CityscapesDataset(_Labelled):
     """
 
     def __init__(self, root: str, split: str = "train", hw=None, *, cache_dir: str | None = None):
-        self.root, self.split, self.hw = root, split, _check_hw(hw)
+        self.root, self.split, self.hw = root, split, check_hw(hw)
         self.cache_dir = cache_dir
         _require_dir(root, "Cityscapes root")
         gt = _require_dir(os.path.join(root, "gtFine", split), "Cityscapes gtFine split folder")
@@ -328,7 +329,7 @@ class Kitti360Stream(_Labelled):
 
     def __init__(self, root: str, drive: str, hw=None, *, cache_dir: str | None = None,
                  small_instance_area: float = 4096):
-        self.root, self.drive, self.hw = root, drive, _check_hw(hw)
+        self.root, self.drive, self.hw = root, drive, check_hw(hw)
         self.cache_dir = cache_dir
         self.small_instance_area = float(small_instance_area)
         _require_dir(root, "KITTI-360 root")
@@ -521,7 +522,7 @@ class SemKittiDvpsDataset(_Labelled):
 
     def __init__(self, root: str, split: str = "train", hw=None, *, sequence=None,
                  intrinsics=None, cache_dir: str | None = None):
-        self.root, self.split, self.hw = root, split, _check_hw(hw)
+        self.root, self.split, self.hw = root, split, check_hw(hw)
         self.cache_dir = cache_dir
         self._override = None if intrinsics is None else tuple(float(v) for v in intrinsics)
         _require_dir(root, "SemKITTI-DVPS root")

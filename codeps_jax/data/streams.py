@@ -14,7 +14,7 @@ from collections import OrderedDict
 import cv2
 import numpy as np
 
-from codeps_jax.data.loaders import _check_hw, read_image
+from codeps_jax.data.loaders import check_hw, read_image
 from codeps_jax.data.sample import rescale_intrinsics, resize_image
 from codeps_jax.data.sample import Sample
 from codeps_jax.errors import BadFrameError, UserError
@@ -99,7 +99,7 @@ class FolderStream(_TripletStream):
                             f"({'/'.join(IMAGE_EXTENSIONS)}), found {len(self.files)}")
         self.num_frames = len(self.files)
         self.intrinsics = _check_intrinsics(intrinsics, path)
-        self.hw = _check_hw(hw)
+        self.hw = check_hw(hw)
         self.name = f"folder-{os.path.basename(os.path.normpath(path))}"
         self.domain = domain
         self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
@@ -141,7 +141,7 @@ class VideoStream(_TripletStream):
             raise UserError(f"{path}: video file is empty (0 bytes)")
         self.path = path
         self.intrinsics = _check_intrinsics(intrinsics, path)
-        self.hw = _check_hw(hw)
+        self.hw = check_hw(hw)
         self.name = f"video-{os.path.splitext(os.path.basename(path))[0]}"
         self.domain = domain
         self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
