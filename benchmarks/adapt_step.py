@@ -31,12 +31,14 @@ from codeps_jax.config import Config
 from codeps_jax.data.sample import Sample
 from codeps_jax.models.codeps import CoDEPSNet
 from codeps_jax.models.conv import IMPLEMENTATIONS, conv_implementation
-from codeps_jax.online import ProtocolMetrics, assemble_batch, make_target_buffer, source_spec
+from codeps_jax.evaluation import ProtocolMetrics
+from codeps_jax.batches import assemble_batch, make_target_buffer, source_spec
 from codeps_jax.buffers import SourceBuffer
 from codeps_jax.state import create_train_state, make_optimizer
 
 
-def _pair(text):
+def parse_hw(text):
+    """"H,W" -> (H, W), for the size arguments."""
     h, w = (int(v) for v in text.split(","))
     return h, w
 
@@ -130,8 +132,8 @@ def breakdown(net, variables, batch, adapt, iters):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--target-size", type=_pair, default=(96, 352))
-    ap.add_argument("--source-size", type=_pair, default=(128, 256))
+    ap.add_argument("--target-size", type=parse_hw, default=(96, 352))
+    ap.add_argument("--source-size", type=parse_hw, default=(128, 256))
     ap.add_argument("--encoder", type=int, default=101)
     ap.add_argument("--iters", type=int, default=7, help="timed frames after warm-up (>= 5)")
     ap.add_argument("--no-breakdown", action="store_true")

@@ -1,335 +1,41 @@
 """The online loop: stream -> protocol-1 metrics -> one adaptation step -> buffers -> checkpoints.
 
 Then protocol 2 (the frozen adapted model on the last 30 % of the stream) and protocol 3 (the
-adapted model on the source validation split). Host-side work (buffers, metrics, files) lives here
-and nowhere in the jitted core.
+adapted model on the source validation split). The host-side work it drives lives beside it,
+nowhere in the jitted core: frames in feed.py, buffers and batches in batches.py, the protocols'
+metrics in evaluation.py, files in report.py.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import logging
-import math
 import signal
 import time
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 from tqdm import tqdm
 
 from codeps_jax import report, steps
+from codeps_jax.batches import assemble_batch, build_source_buffer, make_target_buffer, target_item
+from codeps_jax.buffers import SourceBuffer, TargetBuffer
 from codeps_jax.checkpoint import architecture_of, save_model
-from codeps_jax.buffers import SourceBuffer, TargetBuffer, effective_capacity, rare_class_sample, random_sample
-from codeps_jax.classes import CLASS_NAMES, IGNORE_LABEL, NUM_CLASSES, THING_IDS
-from codeps_jax.config import Config, DataConfig, EvalConfig, StageConfig
-from codeps_jax.data.datasets import open_dataset
-from codeps_jax.data.sample import Sample, resize_sample
+from codeps_jax.config import Config, StageConfig
+from codeps_jax.data.sample import resize_sample
 from codeps_jax.errors import BadFrameError, CheckpointError, UserError
-from codeps_jax.metrics import DepthAccumulator, PanopticAccumulator, SemanticAccumulator, depth_errors
+from codeps_jax.evaluation import ProtocolMetrics, evaluate, exclude_ids, make_predict, panoptic_ground_truth
+from codeps_jax.feed import Resized, check_size, checked_sample, first_hw, open_data
 from codeps_jax.models.codeps import CoDEPSNet
-from codeps_jax.panoptic import instance_targets, panoptic_fusion, panoptic_labels
 from codeps_jax.run_state import latest_run, load_run, save_run
 from codeps_jax.state import TrainState, create_train_state, make_optimizer
 
 log = logging.getLogger("codeps_jax")
-
-
-def open_data(cfg: DataConfig, cache_dir: str | None, *, stream: str | None = None) -> Any:
-    """The dataset or stream a DataConfig describes (`stream` overrides it with a folder/video)."""
-    if stream is not None:
-        kind = "video" if Path(stream).is_file() else "folder"
-        return open_dataset(kind, root=stream, hw=cfg.hw, intrinsics=cfg.intrinsics,
-                            domain=cfg.domain or "stream")
-    return open_dataset(cfg.kind, root=cfg.root, split=cfg.split, hw=cfg.hw, domain=cfg.domain,
-                        num_frames=cfg.num_frames, seed=cfg.seed, intrinsics=cfg.intrinsics,
-                        sequence=cfg.sequence, supersample=cfg.supersample, cache_dir=cache_dir)
-
-
-def panoptic_targets(sample: Sample, config: Config) -> dict[str, np.ndarray]:
-    """Center/offset targets and CE pixel weights (3 on small instances, 0 on void, 1 elsewhere).
-
-    The small-instance area (4096 px at Cityscapes' full 1024x2048) scales with the image area.
-    """
-    il = config.losses.instance_loss
-    h, w = sample.hw
-    area = max(1, int(round(il.small_instance_area * (h * w) / (1024 * 2048))))
-    inst = sample.instance if sample.instance is not None else np.zeros(sample.hw, np.int32)
-    return instance_targets(sample.semantic, inst, sigma=il.sigma, small_instance_area=area,
-                            small_instance_weight=il.small_instance_weight)
-
-
-def gt_panoptic(semantic: np.ndarray, instance: np.ndarray | None, *,
-                ground_truth: str = "panopticapi", sigma: float = 8.0,
-                post: EvalConfig = EvalConfig()) -> np.ndarray:
-    """Ground-truth panoptic map [H, W] for PQ (class*1000 + k, void 255*1000).
-
-    "panopticapi": :func:`panoptic_labels`; thing pixels without an instance id are crowd
-    regions, which PQ ignores as panopticapi does (no instance map: all thing pixels are crowd).
-    "release": as the CoDEPS release, the panoptic fusion (`post`) of the ground-truth semantics
-    with the centre heatmap and offsets of :func:`instance_targets` (`sigma`), so crowd pixels join
-    the nearest instance, and thing pixels become void when the frame has no instance.
-    """
-    inst = np.zeros(semantic.shape, np.int32) if instance is None else instance
-    if ground_truth == "panopticapi":
-        return panoptic_labels(semantic, inst)
-    if ground_truth != "release":
-        raise ValueError(f"unknown panoptic ground truth {ground_truth!r}")
-    t = instance_targets(semantic, inst, sigma=sigma)
-    pan = panoptic_fusion(jnp.asarray(semantic, jnp.int32), jnp.asarray(t["center"]),
-                          jnp.asarray(t["offset"]), threshold=post.center_threshold,
-                          nms_kernel=post.nms_kernel, top_k=post.top_k)
-    return np.asarray(pan)
-
-
-def panoptic_ground_truth(config: Config) -> Callable[[np.ndarray, np.ndarray | None], np.ndarray]:
-    """:func:`gt_panoptic` with the config's `eval.panoptic_ground_truth` and its settings."""
-    return functools.partial(gt_panoptic, ground_truth=config.eval.panoptic_ground_truth,
-                             sigma=config.losses.instance_loss.sigma, post=config.eval)
-
-
-def _k_array(sample: Sample) -> np.ndarray:
-    return np.asarray(sample.intrinsics, np.float32)
-
-
-def check_size(hw: tuple[int, int], what: str) -> None:
-    if hw[0] % 32 or hw[1] % 32:
-        raise UserError(f"{what}: image size {hw[0]}x{hw[1]} must be a multiple of 32 in both "
-                        f"dimensions (set height/width in the config)")
-
-
-# --------------------------------------------------------------------------------- evaluation
-
-
-class ProtocolMetrics:
-    """Accumulates semantic IoU, PQ and depth errors of one protocol, checkpointable.
-
-    With ``depth_labelled_only`` depth is averaged over the frames with a semantic label only (the
-    evaluation sets of protocols 2 and 3 consist of the labelled frames); otherwise over every frame
-    with depth (protocol 1 scores the whole online stream). ``panoptic_gt`` builds the PQ ground
-    truth of a frame from its semantic and instance maps.
-    """
-
-    def __init__(self, exclude: tuple[int, ...] = (), min_depth=0.1, max_depth=80.0, *,
-                 depth_labelled_only: bool = False,
-                 panoptic_gt: Callable[[np.ndarray, np.ndarray | None], np.ndarray] = gt_panoptic):
-        self.exclude = exclude
-        self.panoptic_gt = panoptic_gt
-        self.min_depth, self.max_depth = min_depth, max_depth
-        self.depth_labelled_only = depth_labelled_only
-        self.semantic = SemanticAccumulator(NUM_CLASSES, exclude=exclude)
-        self.panoptic = PanopticAccumulator(NUM_CLASSES, THING_IDS, exclude=exclude)
-        self.depth = DepthAccumulator()
-        self.frames = 0
-        self.labelled = 0
-
-    def update(self, pred: dict, sample: Sample) -> None:
-        self.frames += 1
-        if sample.semantic is not None:
-            self.labelled += 1
-            self.semantic.update(pred["semantic"], sample.semantic)
-            self.panoptic.update(pred["panoptic"], self.panoptic_gt(sample.semantic, sample.instance))
-        depth_counts = sample.semantic is not None or not self.depth_labelled_only
-        if depth_counts and sample.depth is not None and np.any(sample.depth > 0):
-            errs = _depth_errors(pred["depth"], sample.depth, self.min_depth, self.max_depth)
-            self.depth.update(jax.device_get(errs))
-
-    def result(self) -> dict:
-        out: dict[str, Any] = {"frames": self.frames, "labelled_frames": self.labelled}
-        if self.labelled:
-            sem = self.semantic.result()
-            pan = self.panoptic.result()
-            out.update(miou=_pct(sem["miou"]), pq=_nan(pan["pq"]), sq=_nan(pan["sq"]),
-                       rq=_nan(pan["rq"]), pq_th=_nan(pan.get("pq_th")), pq_st=_nan(pan.get("pq_st")),
-                       class_iou={n: _pct(v) for n, v in zip(CLASS_NAMES, sem["iou"])})
-        else:
-            out.update(miou=None, pq=None, sq=None, rq=None, class_iou={})
-        d = self.depth.result() if self.depth.count else {}
-        for k in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"):
-            out[k] = _nan(d.get(k))
-        return out
-
-    def state_dict(self) -> dict:
-        return {"semantic": self.semantic.state_dict(), "panoptic": self.panoptic.state_dict(),
-                "depth": self.depth.state_dict(), "frames": self.frames, "labelled": self.labelled}
-
-    def load_state_dict(self, d: dict) -> None:
-        self.semantic.load_state_dict(d["semantic"])
-        self.panoptic.load_state_dict(d["panoptic"])
-        self.depth.load_state_dict(d["depth"])
-        self.frames, self.labelled = int(d["frames"]), int(d["labelled"])
-
-
-def _depth_errors(pred, gt, min_depth, max_depth):
-    return depth_errors(jnp.asarray(pred), jnp.asarray(gt, jnp.float32), min_depth=min_depth,
-                        max_depth=max_depth)  # jitted inside, min/max static
-
-
-def _pct(v) -> float | None:
-    v = _nan(v)
-    return None if v is None else 100.0 * v
-
-
-def _nan(v) -> float | None:
-    if v is None:
-        return None
-    v = float(v)
-    return None if math.isnan(v) else v
-
-
-def exclude_ids(config: Config) -> tuple[int, ...]:
-    bad = [n for n in config.eval.exclude_classes if n not in CLASS_NAMES]
-    if bad:
-        raise UserError(f"config key 'eval.exclude_classes' names unknown classes {bad}")
-    return tuple(CLASS_NAMES.index(n) for n in config.eval.exclude_classes)
-
-
-def make_predict(net: CoDEPSNet, config: Config) -> Callable:
-    return jax.jit(lambda params, stats, images: steps.predict(net, params, stats, images,
-                                                               config.eval))
-
-
-def evaluate(net: CoDEPSNet, params: dict, batch_stats: dict, dataset: Any, config: Config, *,
-             indices: Iterable[int] | None = None, predict_fn: Callable | None = None,
-             desc: str = "evaluate", skipped: list | None = None) -> dict:
-    """Metrics of a frozen model (EMA params) over `dataset[indices]`; bad frames are skipped.
-
-    Depth is averaged over the labelled frames only (the release evaluates protocols 2 and 3 on the
-    frames that have a semantic label); semantics and PQ are over the labelled frames anyway.
-    """
-    predict_fn = predict_fn or make_predict(net, config)
-    acc = ProtocolMetrics(exclude_ids(config), config.eval.min_depth, config.eval.max_depth,
-                          depth_labelled_only=True, panoptic_gt=panoptic_ground_truth(config))
-    indices = list(range(len(dataset))) if indices is None else list(indices)
-    for i in tqdm(indices, desc=desc, leave=False, dynamic_ncols=True):
-        try:
-            sample = dataset[i]
-        except BadFrameError as e:
-            log.warning("skipping frame %d: %s", i, e)
-            if skipped is not None:
-                skipped.append(str(e))
-            continue
-        out = jax.device_get(predict_fn(params, batch_stats, sample.frames[1][None]))
-        acc.update({k: v[0] for k, v in out.items()}, sample)
-    return acc.result()
-
-
-# --------------------------------------------------------------------------------- the buffers
-
-
-def target_spec(hw: tuple[int, int], with_semantic: bool = False) -> dict:
-    """Target-buffer items: frames and intrinsics; the labels too for the ground-truth mixing."""
-    h, w = hw
-    spec = {"frames": ((3, h, w, 3), np.uint8), "intrinsics": ((4,), np.float32)}
-    if with_semantic:
-        spec["semantic"] = ((h, w), np.uint8)
-    return spec
-
-
-def _ground_truth_mixing(config: Config) -> bool:
-    return config.adapt.mixing.target_labels == "ground_truth"
-
-
-def _target_labels(sample: Sample) -> np.ndarray:
-    if sample.semantic is None:
-        raise UserError(f"adapt.mixing.target_labels=ground_truth needs labelled target frames; "
-                        f"frame {sample.name!r} has no semantic labels")
-    return sample.semantic
-
-
-def source_spec(hw: tuple[int, int]) -> dict:
-    h, w = hw
-    return {"frames": ((3, h, w, 3), np.uint8), "intrinsics": ((4,), np.float32),
-            "semantic": ((h, w), np.uint8), "semantic_weights": ((h, w), np.float32)}
-
-
-def build_source_buffer(config: Config, source: Any, hw: tuple[int, int]) -> SourceBuffer:
-    """The offline source buffer: rare class sampling (or random) over the labelled source set."""
-    rb = config.replay_buffer
-    spec = source_spec(hw)
-    capacity = min(effective_capacity(rb.source_size, spec, rb.max_bytes), len(source))
-    rng = np.random.default_rng(config.seed + 17)
-    if rb.source_sampling == "rcs":
-        counts = source.class_pixel_counts()
-        picks = rare_class_sample(counts, capacity, temperature=rb.temperature, rng=rng)
-    else:
-        picks = random_sample(len(source), capacity, rng)
-    picks = np.sort(picks)  # slots in dataset order, as the release stores its source buffer
-    buffer = SourceBuffer(spec, len(picks), seed=config.seed + 1)
-    for i in tqdm(picks, desc="source buffer", leave=False, dynamic_ncols=True):
-        try:
-            s = resize_sample(source[int(i)], hw)
-        except BadFrameError as e:
-            log.warning("source buffer: skipping %s", e)
-            continue
-        if s.semantic is None:
-            raise UserError(f"source sample {s.name!r} has no semantic labels")
-        buffer.add({"frames": s.frames, "intrinsics": _k_array(s), "semantic": s.semantic,
-                    "semantic_weights": panoptic_targets(s, config)["semantic_weights"]}, domain=s.domain or "source")
-    if len(buffer) == 0:
-        raise UserError("the source buffer is empty: no usable source frame")
-    log.info("source buffer: %d items, %.1f MB", len(buffer), buffer.nbytes / 1e6)
-    return buffer
-
-
-def make_target_buffer(config: Config, hw: tuple[int, int], feature_dim: int) -> TargetBuffer:
-    rb = config.replay_buffer
-    spec = target_spec(hw, with_semantic=_ground_truth_mixing(config))
-    capacity = effective_capacity(rb.target_size, spec, rb.max_bytes)
-    if capacity < 1:
-        raise UserError(f"replay_buffer.max_bytes={rb.max_bytes} leaves room for no target frame")
-    return TargetBuffer(spec, capacity, feature_dim, threshold=rb.similarity_threshold,
-                        strategy=rb.target_sampling, seed=config.seed + 2)
-
-
-def assemble_batch(sample: Sample, target_buffer: TargetBuffer, source_buffer: SourceBuffer,
-                   config: Config) -> dict:
-    """One fixed-shape numpy batch.
-
-    The target replay slots are drawn as `TargetBuffer.sample` draws them: distinct items, or with
-    replacement while the buffer holds fewer items than slots (one item fills both slots, each
-    jittered on its own in the step). Only an empty buffer leaves slots empty: copies of the online
-    frame with target_valid 0.
-    """
-    nt, ns = config.adapt.batch.target_replay, config.adapt.batch.source_replay
-    k = _k_array(sample)
-    batch = {"online": sample.frames, "online_k": k}
-    t_idx = target_buffer.sample(nt) if nt else np.zeros(0, np.int64)
-    tgt = target_buffer.get(t_idx) if len(t_idx) else {"frames": np.zeros((0,) + sample.frames.shape, np.uint8),
-                                                       "intrinsics": np.zeros((0, 4), np.float32)}
-    if len(t_idx) and tgt["frames"].shape[2:4] != sample.frames.shape[1:3]:
-        # replay frames of an earlier stage (S -> T1 -> T2) at another size: fit them to this one
-        labels = tgt.get("semantic", [None] * len(t_idx))
-        fitted = [resize_sample(Sample(frames=f, intrinsics=tuple(float(v) for v in kk),
-                                       semantic=sem), sample.hw)
-                  for f, kk, sem in zip(tgt["frames"], tgt["intrinsics"], labels)]
-        tgt = {"frames": np.stack([r.frames for r in fitted]),
-               "intrinsics": np.stack([_k_array(r) for r in fitted]),
-               **({"semantic": np.stack([r.semantic for r in fitted])} if "semantic" in tgt else {})}
-    pad = nt - len(t_idx)
-    batch["target"] = np.concatenate([tgt["frames"], np.repeat(sample.frames[None], pad, 0)])
-    batch["target_k"] = np.concatenate([tgt["intrinsics"], np.repeat(k[None], pad, 0)])
-    batch["target_valid"] = np.concatenate([np.ones(len(t_idx)), np.zeros(pad)]).astype(np.float32)
-    if _ground_truth_mixing(config):  # the labels the mixes paste: online frame, target replay 0
-        online_labels = _target_labels(sample)
-        rows = [online_labels] + ([tgt["semantic"][0] if len(t_idx) else online_labels]
-                                  if nt else [])
-        batch["mix_ground_truth"] = np.stack(rows).astype(np.uint8)
-    if ns:
-        src = source_buffer.get(source_buffer.sample(ns))
-    else:  # baselines without source replay: empty, fixed-shape placeholders
-        src = {n: np.zeros((0, 1, 1, 1, 3) if n == "frames" else (0, 4) if n == "intrinsics"
-                           else (0, 1, 1), np.uint8 if n in ("frames", "semantic") else np.float32)
-               for n in ("frames", "intrinsics", "semantic", "semantic_weights")}
-    batch["source"] = src["frames"]
-    batch["source_k"] = src["intrinsics"]
-    batch["source_semantic"] = src["semantic"]
-    batch["source_weights"] = src["semantic_weights"]
-    return batch
 
 
 # ------------------------------------------------------------------------------ the online run
@@ -337,6 +43,71 @@ def assemble_batch(sample: Sample, target_buffer: TargetBuffer, source_buffer: S
 
 class _Stop(Exception):
     """Raised inside the stream loop after SIGTERM/SIGINT, once the checkpoint is written."""
+
+
+class _CaughtSignals:
+    """Within the block SIGTERM and SIGINT only record their number (`received`), so that the loop
+    can write a checkpoint and stop; the previous handlers come back on exit."""
+
+    def __enter__(self) -> "_CaughtSignals":
+        self.received = None
+        self._previous = {s: signal.signal(s, self._record) for s in (signal.SIGTERM, signal.SIGINT)}
+        return self
+
+    def _record(self, signum, _frame) -> None:
+        self.received = signum
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
+class _StageStream(NamedTuple):
+    """One stage's target stream: the dataset, its usable frames, how many are adapted on
+    (protocol 1; the rest are protocol 2's) and the feed size."""
+
+    dataset: Any
+    frames: int
+    adapt_frames: int
+    hw: tuple[int, int]
+
+
+@dataclasses.dataclass
+class _Run:
+    """Everything an online run carries from frame to frame, and what its checkpoints hold.
+
+    Attributes:
+      config, net, method: what runs; `stages` and `streams` its target domains in order.
+      predict_fn: the jitted frozen-model prediction; `initial`: the variables it started from.
+      tx, state: the optimiser and the train state (its RNG key included).
+      source_buffer, target_buffer: the replay buffers (None without updates / source replay).
+      new_metrics: a fresh protocol-1 accumulator; `p1` the current stage's.
+      curve, skipped, finished: per-frame points, skipped frames' reasons, finished stages' results.
+      stage_index, position: where the run is: stage and frames consumed within it.
+      ckpt_root, n_frames, offsets: checkpoint folder, frames of all stages, global frame tags.
+    """
+
+    config: Config
+    net: CoDEPSNet
+    method: str
+    stages: tuple[StageConfig, ...]
+    streams: list[_StageStream]
+    predict_fn: Callable
+    initial: dict
+    tx: optax.GradientTransformation
+    state: TrainState
+    source_buffer: SourceBuffer | None
+    target_buffer: TargetBuffer | None
+    new_metrics: Callable[[], ProtocolMetrics]
+    p1: ProtocolMetrics
+    ckpt_root: Path
+    n_frames: int
+    offsets: np.ndarray
+    curve: list = dataclasses.field(default_factory=list)
+    skipped: list = dataclasses.field(default_factory=list)
+    finished: list = dataclasses.field(default_factory=list)
+    stage_index: int = 0
+    position: int = 0
 
 
 def _stages(config: Config) -> tuple[StageConfig, ...]:
@@ -360,181 +131,223 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    method = method or config.method
-    cache = config.cache_dir
     stages = _stages(config)
     if stream is not None and len(stages) > 1:
         raise UserError("--stream replaces the target of a single-stage run; the config has stages")
-    targets = []
+    streams = _open_streams(config, stages, target, stream, max_frames)
+    run = _start_run(config, net, variables, method or config.method, stages, streams, source,
+                     out_dir / "checkpoints")
+    if resume:
+        _restore(run)
+    with _CaughtSignals() as signals:
+        tb = report.TensorBoardLogger(out_dir / "tensorboard")
+        try:
+            while run.stage_index < len(stages):
+                _adapt_stage(run, tb, signals, show_progress)
+        except _Stop:
+            log.warning("stopped by signal %s; resume with --resume", signals.received)
+            raise UserError(f"interrupted; checkpoint saved in {run.ckpt_root} "
+                            f"(continue with --resume)") from None
+    metrics = _run_metrics(run, _protocol_3(run, source_val))
+    _write_outputs(out_dir, run, metrics, tb)
+    return metrics
+
+
+def _open_streams(config: Config, stages: tuple[StageConfig, ...], target, stream: str | None,
+                  max_frames: int | None) -> list[_StageStream]:
+    """Each stage's target stream (`target` replaces the first, `stream` each), sizes checked."""
+    streams = []
     for i, stage in enumerate(stages):
-        ds = target if (target is not None and i == 0) else open_data(stage.target, cache,
+        ds = target if (target is not None and i == 0) else open_data(stage.target, config.cache_dir,
                                                                       stream=stream)
         n_total = len(ds) if max_frames is None else min(len(ds), max_frames)
         if n_total < 2:
             raise UserError(f"the target stream of stage {i} has {n_total} usable frames; "
                             f"at least 2 are needed")
-        hw = stage.target.hw or _first_hw(ds)
+        hw = stage.target.hw or first_hw(ds)
         check_size(hw, f"target of stage {i}")
-        targets.append((ds, n_total, max(1, int(round(config.adapt.adapt_fraction * n_total))), hw))
-    hw_buffer = targets[0][3]
+        streams.append(_StageStream(ds, n_total,
+                                    max(1, int(round(config.adapt.adapt_fraction * n_total))), hw))
+    return streams
 
+
+def _start_run(config: Config, net: CoDEPSNet, variables: dict, method: str,
+               stages: tuple[StageConfig, ...], streams: list[_StageStream], source,
+               ckpt_root: Path) -> _Run:
+    """The run at its first frame: a fresh train state, the source buffer filled, the target
+    buffer (at the first stage's size) empty."""
+    hw_buffer = streams[0].hw
     predict_fn = make_predict(net, config)
     initial = jax.tree.map(jnp.copy, variables)
-    updates = config.adapt.updates
-    trainable = config.adapt.trainable.modules()
     tx = make_optimizer(config.adapt.lr)
-    state = create_train_state(variables, tx=tx, trainable=trainable,
+    state = create_train_state(variables, tx=tx, trainable=config.adapt.trainable.modules(),
                                key=jax.random.PRNGKey(config.seed),
                                motion_window=config.adapt.motion_gate.window)
     source_buffer = target_buffer = None
-    if updates:
+    if config.adapt.updates:
         if config.adapt.batch.source_replay:
-            source = source if source is not None else open_data(config.source, cache)
-            hw_s = config.source.hw or _first_hw(source)
+            source = source if source is not None else open_data(config.source, config.cache_dir)
+            hw_s = config.source.hw or first_hw(source)
             check_size(hw_s, "source")
             source_buffer = build_source_buffer(config, source, hw_s)
         target_buffer = make_target_buffer(config, hw_buffer,
                                            int(_feature_dim(net, variables, hw_buffer)))
-
     exclude = exclude_ids(config)
     new_metrics = lambda: ProtocolMetrics(exclude, config.eval.min_depth, config.eval.max_depth,
                                           panoptic_gt=panoptic_ground_truth(config))
-    p1 = new_metrics()
-    curve: list[dict] = []
-    skipped: list[str] = []
-    finished: list[dict] = []  # per-stage results of the stages already done
-    stage_index, position = 0, 0
-    ckpt_root = out_dir / "checkpoints"
-    n_frames = sum(t[1] for t in targets)
-    if resume:
-        path = latest_run(ckpt_root)
-        if path is None:
-            log.info("no checkpoint under %s: starting from the beginning", ckpt_root)
-        else:
-            state, host = load_run(path, state)
-            if host.get("method") != method or host.get("n_frames") != n_frames:
-                raise CheckpointError(f"checkpoint {path} belongs to another run "
-                                      f"(method {host.get('method')!r}, {host.get('n_frames')} frames)")
-            stage_index, position = int(host["stage"]), int(host["position"])
-            p1.load_state_dict(host["p1"])
-            curve, skipped, finished = host["curve"], host["skipped"], host["finished"]
-            if source_buffer is not None:
-                source_buffer.load_state_dict(host["source_buffer"])
-            if target_buffer is not None:
-                target_buffer.load_state_dict(host["target_buffer"])
-            log.info("resumed from %s at stage %d, frame %d", path, stage_index, position)
+    return _Run(config=config, net=net, method=method, stages=stages, streams=streams,
+                predict_fn=predict_fn, initial=initial, tx=tx, state=state,
+                source_buffer=source_buffer, target_buffer=target_buffer, new_metrics=new_metrics,
+                p1=new_metrics(), ckpt_root=ckpt_root, n_frames=sum(t.frames for t in streams),
+                offsets=np.cumsum([0] + [t.adapt_frames for t in streams]))  # global frame tags
 
-    def checkpoint(stage: int, frame: int, tag: int) -> None:
-        host = {"method": method, "n_frames": n_frames, "stage": stage, "position": frame,
-                "p1": p1.state_dict(), "curve": curve, "skipped": skipped, "finished": finished}
-        if source_buffer is not None:
-            host["source_buffer"] = source_buffer.state_dict()
-        if target_buffer is not None:
-            host["target_buffer"] = target_buffer.state_dict()
-        save_run(ckpt_root, tag, state, host, keep=config.adapt.keep_checkpoints)
 
-    stop = {"signal": None}
+def _restore(run: _Run) -> None:
+    """Continues from the newest checkpoint under `run.ckpt_root`, if there is one."""
+    path = latest_run(run.ckpt_root)
+    if path is None:
+        log.info("no checkpoint under %s: starting from the beginning", run.ckpt_root)
+        return
+    run.state, host = load_run(path, run.state)
+    if host.get("method") != run.method or host.get("n_frames") != run.n_frames:
+        raise CheckpointError(f"checkpoint {path} belongs to another run "
+                              f"(method {host.get('method')!r}, {host.get('n_frames')} frames)")
+    run.stage_index, run.position = int(host["stage"]), int(host["position"])
+    run.p1.load_state_dict(host["p1"])
+    run.curve, run.skipped, run.finished = host["curve"], host["skipped"], host["finished"]
+    if run.source_buffer is not None:
+        run.source_buffer.load_state_dict(host["source_buffer"])
+    if run.target_buffer is not None:
+        run.target_buffer.load_state_dict(host["target_buffer"])
+    log.info("resumed from %s at stage %d, frame %d", path, run.stage_index, run.position)
 
-    def on_signal(signum, _frame):
-        stop["signal"] = signum
 
-    old_handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
-    tb = report.TensorBoardLogger(out_dir / "tensorboard")
-    offsets = np.cumsum([0] + [t[2] for t in targets])  # global frame tags across stages
+def _checkpoint(run: _Run, stage: int, frame: int, tag: int) -> None:
+    """Saves the whole online state as at `frame` of `stage` (checkpoint number `tag`)."""
+    host = {"method": run.method, "n_frames": run.n_frames, "stage": stage, "position": frame,
+            "p1": run.p1.state_dict(), "curve": run.curve, "skipped": run.skipped,
+            "finished": run.finished}
+    if run.source_buffer is not None:
+        host["source_buffer"] = run.source_buffer.state_dict()
+    if run.target_buffer is not None:
+        host["target_buffer"] = run.target_buffer.state_dict()
+    save_run(run.ckpt_root, tag, run.state, host, keep=run.config.adapt.keep_checkpoints)
+
+
+def _adapt_stage(run: _Run, tb: report.TensorBoardLogger, signals: _CaughtSignals,
+                 show_progress: bool) -> None:
+    """The current stage from `run.position` on: its stream's adapted part frame by frame, then
+    protocol 2 on the rest; the run moves on to the next stage (checkpointed at its start)."""
+    config, method, n_stages = run.config, run.method, len(run.stages)
+    ds, n_total, n_adapt, hw_t = run.streams[run.stage_index]
+    stage = run.stages[run.stage_index]
+    stage_adapt = dataclasses.replace(
+        config.adapt, ema=dataclasses.replace(config.adapt.ema, alpha=stage.ema_alpha))
+    step_fn = (steps.make_adapt_step(run.net, run.tx, stage_adapt, config.losses, config.eval)
+               if config.adapt.updates else None)
+    bar = tqdm(total=n_adapt, initial=run.position, desc=f"{method}: adapt"
+               + (f" (stage {run.stage_index + 1}/{n_stages})" if n_stages > 1 else ""),
+               dynamic_ncols=True, disable=not show_progress)
+    t0, done_here = time.perf_counter(), 0
     try:
-        while stage_index < len(stages):
-            ds, n_total, n_adapt, hw_t = targets[stage_index]
-            stage = stages[stage_index]
-            stage_adapt = dataclasses.replace(
-                config.adapt, ema=dataclasses.replace(config.adapt.ema, alpha=stage.ema_alpha))
-            step_fn = (steps.make_adapt_step(net, tx, stage_adapt, config.losses, config.eval)
-                       if updates else None)
-            bar = tqdm(total=n_adapt, initial=position, desc=f"{method}: adapt"
-                       + (f" (stage {stage_index + 1}/{len(stages)})" if len(stages) > 1 else ""),
-                       dynamic_ncols=True, disable=not show_progress)
-            t0, done_here = time.perf_counter(), 0
-            try:
-                while position < n_adapt:
-                    i = position
-                    position += 1
-                    tag = int(offsets[stage_index]) + position
-                    try:
-                        sample = _checked(resize_sample(ds[i], hw_t), i)
-                    except BadFrameError as e:
-                        log.warning("skipping frame %d: %s", i, e)
-                        skipped.append(str(e))
-                        bar.update(1)
-                        continue
-                    if updates:
-                        batch = assemble_batch(sample, target_buffer, source_buffer, config)
-                        state, out = step_fn(state, batch)
-                        out = jax.device_get(out)
-                        if not out["accepted"]:
-                            log.warning("frame %d: non-finite loss or gradient, update rejected", i)
-                        buffered = resize_sample(sample, hw_buffer)
-                        item = {"frames": buffered.frames, "intrinsics": _k_array(buffered)}
-                        if _ground_truth_mixing(config):
-                            item["semantic"] = _target_labels(buffered)
-                        target_buffer.maybe_add(item, out["features"], domain=sample.domain
-                                                or stage.target.domain or "target")
-                    else:
-                        out = jax.device_get(predict_fn(state.ema_params, state.batch_stats,
-                                                        sample.frames[1][None]))
-                        out = {k: v[0] for k, v in out.items()}
-                    p1.update(out, sample)
-                    done_here += 1
-                    point = {"frame": i, **{k: p1.result().get(k) for k in ("miou", "pq", "abs_rel")}}
-                    if len(stages) > 1:
-                        point["stage"] = stage_index
-                    if updates:
-                        point.update(loss=float(out["loss"]), gated=bool(out["gated"]),
-                                     buffer=len(target_buffer))
-                        if i % config.adapt.log_every == 0:
-                            tb.scalars(tag, {k: float(out[k]) for k in
-                                             ("loss", "photometric", "ce_source", "ce_mix")})
-                            fps = done_here / max(time.perf_counter() - t0, 1e-9)
-                            bar.set_postfix(fps=f"{fps:.2f}", loss=f"{float(out['loss']):.3f}",
-                                            buf=len(target_buffer))
-                    curve.append(point)
-                    bar.update(1)
-                    # one save per frame: a signal at a scheduled frame reuses that checkpoint
-                    if (position % config.adapt.checkpoint_every == 0 or position == n_adapt
-                            or stop["signal"] is not None):
-                        checkpoint(stage_index, position, tag)
-                    if stop["signal"] is not None:
-                        raise _Stop()
-            finally:
-                bar.close()
-            # Protocol 2 of this stage: the frozen adapted (EMA) model on the rest of its stream.
-            p2 = evaluate(net, state.ema_params, state.batch_stats, _Resized(ds, hw_t), config,
-                          indices=range(n_adapt, n_total), predict_fn=predict_fn,
-                          desc=f"{method}: protocol 2", skipped=skipped)
-            finished.append({"domain": stage.target.domain, "frames": n_total,
-                             "protocol_1": p1.result(), "protocol_2": p2})
-            stage_index, position = stage_index + 1, 0
-            p1 = new_metrics()
-            if stage_index < len(stages):
-                checkpoint(stage_index, 0, int(offsets[stage_index]))
-    except _Stop:
-        log.warning("stopped by signal %s; resume with --resume", stop["signal"])
-        raise UserError(f"interrupted; checkpoint saved in {ckpt_root} (continue with --resume)") from None
+        while run.position < n_adapt:
+            i = run.position
+            run.position += 1
+            tag = int(run.offsets[run.stage_index]) + run.position
+            out = _online_frame(run, step_fn, stage, i)
+            if out is None:  # a bad frame, skipped
+                bar.update(1)
+                continue
+            done_here += 1
+            _record_frame(run, out, i, tag, tb, bar, done_here, t0)
+            bar.update(1)
+            # one save per frame: a signal at a scheduled frame reuses that checkpoint
+            if (run.position % config.adapt.checkpoint_every == 0 or run.position == n_adapt
+                    or signals.received is not None):
+                _checkpoint(run, run.stage_index, run.position, tag)
+            if signals.received is not None:
+                raise _Stop()
     finally:
-        for sig, handler in old_handlers.items():
-            signal.signal(sig, handler)
+        bar.close()
+    # Protocol 2 of this stage: the frozen adapted (EMA) model on the rest of its stream.
+    p2 = evaluate(run.net, run.state.ema_params, run.state.batch_stats, Resized(ds, hw_t), config,
+                  indices=range(n_adapt, n_total), predict_fn=run.predict_fn,
+                  desc=f"{method}: protocol 2", skipped=run.skipped)
+    run.finished.append({"domain": stage.target.domain, "frames": n_total,
+                         "protocol_1": run.p1.result(), "protocol_2": p2})
+    run.stage_index, run.position = run.stage_index + 1, 0
+    run.p1 = run.new_metrics()
+    if run.stage_index < n_stages:
+        _checkpoint(run, run.stage_index, 0, int(run.offsets[run.stage_index]))
 
-    ema, stats = state.ema_params, state.batch_stats
-    # Protocol 3: the adapted model on the source validation split.
-    p3 = None
-    if config.source_val.kind:
-        val = source_val if source_val is not None else open_data(config.source_val, cache)
-        hw_v = config.source_val.hw or _first_hw(val)
-        n_val = len(val) if config.eval.max_frames is None else min(len(val), config.eval.max_frames)
-        p3 = evaluate(net, ema, stats, _Resized(val, hw_v), config, indices=range(n_val),
-                      predict_fn=predict_fn, desc=f"{method}: protocol 3")
-    last = finished[-1]
+
+def _online_frame(run: _Run, step_fn: Callable | None, stage: StageConfig, i: int) -> dict | None:
+    """Frame `i` of the current stage: one adaptation step (or the frozen model's prediction),
+    the target buffer's admission, protocol 1. Returns the step's host outputs; None when the
+    frame cannot be used (recorded in `run.skipped`)."""
+    ds, hw_t = run.streams[run.stage_index].dataset, run.streams[run.stage_index].hw
+    try:
+        sample = checked_sample(resize_sample(ds[i], hw_t), i)
+    except BadFrameError as e:
+        log.warning("skipping frame %d: %s", i, e)
+        run.skipped.append(str(e))
+        return None
+    if run.config.adapt.updates:
+        batch = assemble_batch(sample, run.target_buffer, run.source_buffer, run.config)
+        run.state, out = step_fn(run.state, batch)
+        out = jax.device_get(out)
+        if not out["accepted"]:
+            log.warning("frame %d: non-finite loss or gradient, update rejected", i)
+        item = target_item(sample, run.streams[0].hw, run.config)  # at the first stage's size
+        run.target_buffer.maybe_add(item, out["features"], domain=sample.domain
+                                    or stage.target.domain or "target")
+    else:
+        out = jax.device_get(run.predict_fn(run.state.ema_params, run.state.batch_stats,
+                                            sample.frames[1][None]))
+        out = {k: v[0] for k, v in out.items()}
+    run.p1.update(out, sample)
+    return out
+
+
+def _record_frame(run: _Run, out: dict, i: int, tag: int, tb: report.TensorBoardLogger, bar,
+                  done_here: int, t0: float) -> None:
+    """The frame's point on the curve (running protocol-1 metrics, the loss) and its logs (the
+    progress bar shows the frames per second of the `done_here` frames since `t0`)."""
+    point = {"frame": i, **{k: run.p1.result().get(k) for k in ("miou", "pq", "abs_rel")}}
+    if len(run.stages) > 1:
+        point["stage"] = run.stage_index
+    if run.config.adapt.updates:
+        point.update(loss=float(out["loss"]), gated=bool(out["gated"]),
+                     buffer=len(run.target_buffer))
+        if i % run.config.adapt.log_every == 0:
+            tb.scalars(tag, {k: float(out[k]) for k in
+                             ("loss", "photometric", "ce_source", "ce_mix")})
+            fps = done_here / max(time.perf_counter() - t0, 1e-9)
+            bar.set_postfix(fps=f"{fps:.2f}", loss=f"{float(out['loss']):.3f}",
+                            buf=len(run.target_buffer))
+    run.curve.append(point)
+
+
+def _protocol_3(run: _Run, source_val) -> dict | None:
+    """Protocol 3: the adapted (EMA) model on the source validation split (None without one)."""
+    config = run.config
+    if not config.source_val.kind:
+        return None
+    val = source_val if source_val is not None else open_data(config.source_val, config.cache_dir)
+    hw_v = config.source_val.hw or first_hw(val)
+    n_val = len(val) if config.eval.max_frames is None else min(len(val), config.eval.max_frames)
+    return evaluate(run.net, run.state.ema_params, run.state.batch_stats, Resized(val, hw_v),
+                    config, indices=range(n_val), predict_fn=run.predict_fn,
+                    desc=f"{run.method}: protocol 3")
+
+
+def _run_metrics(run: _Run, p3: dict | None) -> dict:
+    """The metrics object of the run: the last stage's protocols 1 and 2, protocol 3, buffers."""
+    last = run.finished[-1]
+    source_buffer, target_buffer = run.source_buffer, run.target_buffer
     metrics = {
-        "method": method, "frames": n_frames, "skipped_frames": len(skipped),
-        "rejected_updates": int(state.rejected),
+        "method": run.method, "frames": run.n_frames, "skipped_frames": len(run.skipped),
+        "rejected_updates": int(run.state.rejected),
         "protocol_1": last["protocol_1"], "protocol_2": last["protocol_2"], "protocol_3": p3,
         "buffer_bytes": {"source": source_buffer.nbytes if source_buffer else 0,
                          "target": target_buffer.nbytes if target_buffer else 0},
@@ -542,52 +355,27 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
     }
     if target_buffer is not None:
         metrics["target_buffer_domains"] = target_buffer.domain_counts()
-    if len(stages) > 1:
-        metrics["stages"] = finished
-    tb.scalars(n_frames, {f"{p}/{k}": metrics[p][k] for p in ("protocol_1", "protocol_2", "protocol_3")
-                          for k in ("miou", "pq", "abs_rel")
-                          if metrics[p] and metrics[p].get(k) is not None})
-    tb.close()
-    report.write_report(out_dir, {method: metrics}, {method: curve}, metrics=metrics)
-    with open(out_dir / "curve.jsonl", "w") as f:
-        for point in curve:
-            f.write(json.dumps(point) + "\n")
-    ds, n_total, n_adapt, hw_t = targets[-1]
-    _write_pictures(out_dir, initial, ema, stats, ds, hw_t, n_adapt, n_total, predict_fn)
-    save_model(out_dir / "adapted", {"params": ema, "batch_stats": stats}, architecture_of(net))
+    if len(run.stages) > 1:
+        metrics["stages"] = run.finished
     return metrics
 
 
-def _checked(sample: Sample, index: int) -> Sample:
-    """Rejects frames whose float inputs are not finite (a BadFrameError, so the frame is skipped)."""
-    if not np.isfinite(np.asarray(sample.intrinsics, np.float64)).all():
-        raise BadFrameError(f"frame {index} ({sample.name}): non-finite intrinsics {sample.intrinsics}")
-    if sample.depth is not None and not np.isfinite(sample.depth).all():
-        raise BadFrameError(f"frame {index} ({sample.name}): non-finite values in the depth map")
-    return sample
-
-
-class _Resized:
-    """A dataset view that resizes each sample to a fixed feed size."""
-
-    def __init__(self, dataset, hw):
-        self.dataset, self.hw = dataset, hw
-
-    def __len__(self):
-        return len(self.dataset)
-
-    def __getitem__(self, i):
-        return resize_sample(self.dataset[i], self.hw)
-
-
-def _first_hw(dataset) -> tuple[int, int]:
-    for i in range(min(len(dataset), 10)):
-        try:
-            h, w = dataset[i].hw
-            return (h // 32 * 32, w // 32 * 32)
-        except BadFrameError:
-            continue
-    raise UserError("no readable frame among the first 10 of the stream")
+def _write_outputs(out_dir: Path, run: _Run, metrics: dict, tb: report.TensorBoardLogger) -> None:
+    """metrics.json, table.md, curve.png, curve.jsonl, the last TensorBoard scalars, pictures of
+    the last stage's protocol-2 frames and the adapted (EMA) model."""
+    ema, stats = run.state.ema_params, run.state.batch_stats
+    tb.scalars(run.n_frames, {f"{p}/{k}": metrics[p][k]
+                              for p in ("protocol_1", "protocol_2", "protocol_3")
+                              for k in ("miou", "pq", "abs_rel")
+                              if metrics[p] and metrics[p].get(k) is not None})
+    tb.close()
+    report.write_report(out_dir, {run.method: metrics}, {run.method: run.curve}, metrics=metrics)
+    with open(out_dir / "curve.jsonl", "w") as f:
+        for point in run.curve:
+            f.write(json.dumps(point) + "\n")
+    ds, n_total, n_adapt, hw_t = run.streams[-1]
+    _write_pictures(out_dir, run.initial, ema, stats, ds, hw_t, n_adapt, n_total, run.predict_fn)
+    save_model(out_dir / "adapted", {"params": ema, "batch_stats": stats}, architecture_of(run.net))
 
 
 def _feature_dim(net, variables, hw) -> int:
@@ -599,9 +387,9 @@ def _feature_dim(net, variables, hw) -> int:
 
 def _write_pictures(out_dir, initial, ema, stats, target, hw, n_adapt, n_total, predict_fn,
                     count=3) -> None:
-    """Depth colour maps, panoptic overlays and a before/after strip of frames of protocol 2."""
+    """Predictions of the initial and the adapted model on frames of protocol 2, as pictures."""
     picks = np.unique(np.linspace(n_adapt, n_total - 1, count).round().astype(int))
-    images, before, after = [], [], []
+    shown, images, before, after = [], [], [], []
     for i in picks:
         try:
             s = resize_sample(target[int(i)], hw)
@@ -610,11 +398,8 @@ def _write_pictures(out_dir, initial, ema, stats, target, hw, n_adapt, n_total, 
         img = s.frames[1]
         b = jax.device_get(predict_fn(initial["params"], initial["batch_stats"], img[None]))
         a = jax.device_get(predict_fn(ema, stats, img[None]))
+        shown.append(int(i))
         images.append(img)
         before.append({"depth": b["depth"][0], "panoptic": b["panoptic"][0]})
         after.append({"depth": a["depth"][0], "panoptic": a["panoptic"][0]})
-        report.save_png(out_dir / f"depth_{i:05d}.png", report.colorize_depth(a["depth"][0]))
-        report.save_png(out_dir / f"panoptic_{i:05d}.png",
-                        report.panoptic_overlay(img, a["panoptic"][0]))
-    if images:
-        report.save_png(out_dir / "before_after.png", report.before_after_strip(images, before, after))
+    report.write_pictures(out_dir, shown, images, before, after)
