@@ -18,6 +18,13 @@ STAGE_SIZES: dict[int, tuple[int, int, int, int]] = {
 }
 BOTTLENECK: dict[int, bool] = {18: False, 34: False, 50: True, 101: True}
 
+# Test-only: one basic block per stage (flax's ImageNet example keeps a `_ResNet1` for its tests).
+# ResNet-18's layers, channels and parameter names at half its blocks, so that tests of the
+# plumbing around the network (steps, online loop, CLI) compile fast. Deliberately absent from
+# STAGE_SIZES: no config (model.encoder_depth) and no checkpoint (architecture.json) can name it.
+TEST_DEPTH = 10
+_TEST_STAGE_SIZES = {TEST_DEPTH: (1, 1, 1, 1)}
+
 # torchvision initialises convolutions with kaiming_normal_(mode="fan_out", nonlinearity="relu").
 _kaiming_fan_out = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
 
@@ -26,19 +33,19 @@ def feature_channels(depth: int) -> tuple[int, int, int, int, int]:
     """Channels of the five encoder features.
 
     Args:
-      depth: ResNet depth, one of 18, 34, 50, 101.
+      depth: ResNet depth, one of 18, 34, 50, 101 (or the test-only TEST_DEPTH).
 
     Returns:
       (c_1/2, c_1/4, c_1/8, c_1/16, c_1/32), e.g. (64, 256, 512, 1024, 2048) for ResNet-101.
     """
     _check_depth(depth)
-    if BOTTLENECK[depth]:
+    if BOTTLENECK.get(depth, False):
         return (64, 256, 512, 1024, 2048)
     return (64, 64, 128, 256, 512)
 
 
 def _check_depth(depth: int) -> None:
-    if depth not in STAGE_SIZES:
+    if depth not in STAGE_SIZES and depth not in _TEST_STAGE_SIZES:
         raise ValueError(f"ResNet depth must be one of {sorted(STAGE_SIZES)}, got {depth}")
 
 
@@ -116,7 +123,7 @@ class ResNet(nn.Module):
     [, downsample_conv, downsample_bn]} (torch: encoder.layer{n}.{k}.downsample.{0,1}).
 
     Attributes:
-      depth: 18, 34, 50 or 101.
+      depth: 18, 34, 50 or 101 (or the test-only TEST_DEPTH).
       in_channels: channels of the input (3 for one RGB image, 6 for two stacked frames).
     """
 
@@ -139,8 +146,9 @@ class ResNet(nn.Module):
         _check_depth(self.depth)
         if x.ndim != 4 or x.shape[-1] != self.in_channels:
             raise ValueError(f"ResNet expects [B, H, W, {self.in_channels}], got shape {x.shape}")
-        block_cls = Bottleneck if BOTTLENECK[self.depth] else BasicBlock
-        expansion = 4 if BOTTLENECK[self.depth] else 1
+        bottleneck = BOTTLENECK.get(self.depth, False)
+        block_cls = Bottleneck if bottleneck else BasicBlock
+        expansion = 4 if bottleneck else 1
 
         y = Conv(64, (7, 7), strides=(2, 2), padding=((3, 3), (3, 3)), use_bias=False,
                  kernel_init=_kaiming_fan_out, name="conv1")(x)
@@ -150,7 +158,7 @@ class ResNet(nn.Module):
         y = nn.max_pool(y, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
         in_planes = 64
         for stage, (num_blocks, planes) in enumerate(
-                zip(STAGE_SIZES[self.depth], (64, 128, 256, 512)), start=1):
+                zip(stage_sizes(self.depth), (64, 128, 256, 512)), start=1):
             for k in range(num_blocks):
                 stride = 2 if (k == 0 and stage > 1) else 1
                 downsample = k == 0 and (stride != 1 or in_planes != planes * expansion)
@@ -163,4 +171,4 @@ class ResNet(nn.Module):
 def stage_sizes(depth: int) -> Sequence[int]:
     """Blocks per stage for a ResNet depth (e.g. (3, 4, 23, 3) for 101)."""
     _check_depth(depth)
-    return STAGE_SIZES[depth]
+    return STAGE_SIZES.get(depth) or _TEST_STAGE_SIZES[depth]
