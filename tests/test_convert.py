@@ -53,7 +53,10 @@ def _release_file(tmp_path: Path, model: ReleaseModel) -> Path:
     return path
 
 
-@pytest.fixture(scope="module", params=[(18, True), (101, False)], ids=["resnet18", "resnet101"])
+# The ResNet-101 parity and the second image size compile a network each (~20-50 s on 2 cores):
+# they run with the slow tests; the default run keeps ResNet-18 at one size.
+@pytest.fixture(scope="module", params=[(18, True), pytest.param((101, False), marks=pytest.mark.slow)],
+                ids=["resnet18", "resnet101"])
 def converted(request, tmp_path_factory):
     depth, thing_mask = request.param
     torch.manual_seed(depth)
@@ -96,7 +99,7 @@ def _assert_close(name, ours, ref, rel=False):
     assert err <= TOL, f"{name}: max error {err:.3g} > {TOL} (|ref| up to {np.abs(ref).max():.3g})"
 
 
-@pytest.mark.parametrize("size_index", [0, 1])
+@pytest.mark.parametrize("size_index", [0, pytest.param(1, marks=pytest.mark.slow)])
 def test_forward_matches_torch(converted, size_index):
     model, architecture, net, variables = converted
     hw = [(64, 128), (96, 160)][size_index] if net.encoder_depth == 18 else \
