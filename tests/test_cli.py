@@ -1,5 +1,6 @@
-"""The real CLI in subprocesses: pretrain -> adapt -> evaluate -> predict on the tiny synthetic config,
-and every subcommand's bad-input paths (exit code 2, one line naming the problem)."""
+"""The command line: every subcommand's bad-input paths (exit code 2, one line naming the
+problem), --help, render and --init run `cli.main` in this process; the real entry point runs in
+subprocesses, pretrain -> adapt -> evaluate -> predict on the tiny synthetic config (slow)."""
 
 import json
 import math
@@ -11,11 +12,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from codeps_jax import cli
+
 ROOT = Path(__file__).resolve().parent.parent
 TINY = str(ROOT / "configs" / "synthetic_tiny.yaml")
 
 
-def cli(*args, cwd=None, timeout=1500):
+def cli_process(*args, cwd=None, timeout=1500):
+    """The command line in a subprocess, as `python -m codeps_jax.cli` (the console script's
+    `main`, exit code included)."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     return subprocess.run([sys.executable, "-m", "codeps_jax.cli", *map(str, args)], cwd=cwd,
                           env=env, capture_output=True, text=True, timeout=timeout)
@@ -26,11 +31,24 @@ def ok(proc):
     return proc
 
 
-def user_error(proc, *needles):
-    assert proc.returncode == 2, f"exit {proc.returncode}\n{proc.stderr[-3000:]}"
-    lines = [l for l in proc.stderr.strip().splitlines() if l.strip()]
-    assert "Traceback" not in proc.stderr, proc.stderr
-    message = lines[-1]
+def run_main(capsys, *args):
+    """`cli.main` in this process: (exit code, stdout, stderr). argparse's own errors and --help
+    leave through SystemExit, the commands' user errors through main's return value."""
+    try:
+        code = cli.main([str(a) for a in args])
+    except SystemExit as e:
+        code = e.code
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def user_error(capsys, args, *needles):
+    code, _, err = run_main(capsys, *args)
+    assert code == 2, f"exit {code}\n{err[-3000:]}"
+    assert "Traceback" not in err, err
+    lines = [l for l in err.strip().splitlines() if l.strip()]
+    assert len(lines) == 1, err
+    message = lines[0]
     for needle in needles:
         assert needle in message, f"{needle!r} not in {message!r}"
     return message
@@ -41,7 +59,7 @@ def pretrained(tmp_path_factory):
     root = tmp_path_factory.mktemp("cli")
     cache = root / "cache"
     # with the demo's warm start: the supervised depth and pose terms in the first 2 of 3 steps
-    ok(cli("pretrain", "--config", TINY, "--set", f"cache_dir={cache}", "--set", "pretrain.steps=3",
+    ok(cli_process("pretrain", "--config", TINY, "--set", f"cache_dir={cache}", "--set", "pretrain.steps=3",
            *SUPERVISED, "--out", root / "pretrained"))
     return root, cache
 
@@ -51,6 +69,7 @@ SUPERVISED = ("--set", "pretrain.loss_weights.depth_supervised=1", "--set",
               "--set", "pretrain.log_every=1")
 
 
+@pytest.mark.slow
 def test_pretraining_warm_start_weighs_the_supervised_terms_in_its_first_steps_only(pretrained):
     root, _ = pretrained
     history = json.loads((root / "pretrained" / "pretrain_log.json").read_text())["history"]
@@ -74,7 +93,12 @@ def test_pretrain_adapt_evaluate_predict(pretrained):
     ckpt = root / "pretrained"
     assert (ckpt / "architecture.json").is_file() and (ckpt / "pretrain_log.json").is_file()
     out = root / "adapt"
-    proc = ok(cli("adapt", "--config", TINY, "--set", f"cache_dir={cache}", "--checkpoint", ckpt,
+    # the entry point's exit code and one-line message for a user error
+    bad = cli_process("pretrain", "--config", root / "missing.yaml", "--out", root / "o")
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr, bad.stderr[-3000:]
+    assert bad.stderr.strip().splitlines()[-1] == (
+        f"codeps-jax pretrain: error: config file {str(root / 'missing.yaml')!r} does not exist")
+    proc = ok(cli_process("adapt", "--config", TINY, "--set", f"cache_dir={cache}", "--checkpoint", ckpt,
                   "--out", out, "--max-frames", 10))
     assert "P1 mIoU" in proc.stdout
     metrics = json.loads((out / "metrics.json").read_text())
@@ -97,7 +121,7 @@ def test_pretrain_adapt_evaluate_predict(pretrained):
     assert (out / "adapted" / "architecture.json").is_file()
 
     ev = root / "eval"
-    ok(cli("evaluate", "--config", TINY, "--set", f"cache_dir={cache}", "--checkpoint",
+    ok(cli_process("evaluate", "--config", TINY, "--set", f"cache_dir={cache}", "--checkpoint",
            out / "adapted", "--out", ev))
     emetrics = json.loads((ev / "metrics.json").read_text())
     assert 0 <= emetrics["protocol_2"]["miou"] <= 100 and 0 <= emetrics["protocol_3"]["miou"] <= 100
@@ -109,7 +133,7 @@ def test_pretrain_adapt_evaluate_predict(pretrained):
     for i in range(2):
         cv2.imwrite(str(root / f"f{i}.png"), cv2.cvtColor(seq["rgb"][i], cv2.COLOR_RGB2BGR))
     pred = root / "pred"
-    ok(cli("predict", "--checkpoint", ckpt, "--image", root / "f0.png", "--next-image",
+    ok(cli_process("predict", "--checkpoint", ckpt, "--image", root / "f0.png", "--next-image",
            root / "f1.png", "--out", pred))
     z = np.load(pred / "f0.npz")
     assert z["depth"].shape == (40, 100) and z["depth"].dtype == np.float32
@@ -124,12 +148,13 @@ def test_pretrain_adapt_evaluate_predict(pretrained):
     assert not (pred / "f1.npz").exists()  # the next image only serves the pose
     # a folder: every frame gets outputs, all but the last a pose
     pf = root / "pred_folder"
-    ok(cli("predict", "--checkpoint", ckpt, "--folder", root, "--size", "32,96", "--out", pf))
+    ok(cli_process("predict", "--checkpoint", ckpt, "--folder", root, "--size", "32,96", "--out", pf))
     assert sorted(p.name for p in pf.glob("*.npz")) == ["f0.npz", "f1.npz"]
     assert "pose_next" in np.load(pf / "f0.npz") and "pose_next" not in np.load(pf / "f1.npz")
     assert np.load(pf / "f0.npz")["depth"].shape == (32, 96)
 
 
+@pytest.mark.slow
 def test_pretrain_init_starts_from_the_checkpoint(tmp_path, pretrained):
     """One step from `--init` moves every parameter by at most the learning rate (Adam's first
     update is lr * g / (|g| + eps)), and some by a good part of it; a random start would be far."""
@@ -138,7 +163,7 @@ def test_pretrain_init_starts_from_the_checkpoint(tmp_path, pretrained):
 
     root, cache = pretrained
     lr = 5e-4
-    ok(cli("pretrain", "--config", TINY, "--set", f"cache_dir={cache}", "--set", "pretrain.steps=1",
+    ok(cli_process("pretrain", "--config", TINY, "--set", f"cache_dir={cache}", "--set", "pretrain.steps=1",
            "--set", f"pretrain.lr={lr}", "--init", root / "pretrained", "--out", tmp_path / "more"))
     before = flatten_dict(load_model(root / "pretrained")[1]["params"])
     after = flatten_dict(load_model(tmp_path / "more")[1]["params"])
@@ -147,65 +172,92 @@ def test_pretrain_init_starts_from_the_checkpoint(tmp_path, pretrained):
     assert lr / 2 < moved <= lr * (1 + 1e-4), moved
 
 
-def test_bad_inputs_exit_2_with_one_line(tmp_path, pretrained):
-    root, cache = pretrained
-    ckpt = root / "pretrained"
-    user_error(cli("pretrain", "--config", tmp_path / "missing.yaml", "--out", tmp_path / "o"),
+def test_bad_inputs_exit_2_with_one_line(tmp_path, capsys, untrained_checkpoint):
+    ckpt = untrained_checkpoint
+    user_error(capsys, ("pretrain", "--config", tmp_path / "missing.yaml", "--out", tmp_path / "o"),
                "missing.yaml", "does not exist")
-    user_error(cli("pretrain", "--config", TINY, "--set", "adapt.bogus=1", "--out", tmp_path / "o"),
+    user_error(capsys, ("pretrain", "--config", TINY, "--set", "adapt.bogus=1", "--out", tmp_path / "o"),
                "adapt.bogus")
-    user_error(cli("pretrain", "--config", TINY, "--set", "model.encoder_depth=7",
-                   "--out", tmp_path / "o"), "model.encoder_depth")
-    user_error(cli("pretrain", "--config", TINY, "--init", tmp_path / "noinit", "--out",
-                   tmp_path / "o"), "noinit")
-    user_error(cli("pretrain", "--config", TINY, "--set", "model.encoder_depth=34", "--init", ckpt,
-                   "--out", tmp_path / "o"), "encoder_depth")
-    user_error(cli("pretrain", "--config", TINY, "--init-encoder", tmp_path / "r18.pth",
-                   "--out", tmp_path / "o"), "r18.pth")
-    user_error(cli("adapt", "--config", TINY, "--checkpoint", tmp_path / "nockpt",
-                   "--out", tmp_path / "o"), "nockpt")
-    user_error(cli("adapt", "--config", TINY, "--set", "model.encoder_depth=34", "--checkpoint",
-                   ckpt, "--out", tmp_path / "o"), "encoder_depth")
-    user_error(cli("adapt", "--config", TINY, "--checkpoint", ckpt, "--out", tmp_path / "o",
-                   "--stream", tmp_path), "--intrinsics")
-    user_error(cli("adapt", "--config", TINY, "--checkpoint", ckpt, "--out", tmp_path / "o",
-                   "--stream", tmp_path, "--intrinsics", "0,1,2,3"), "intrinsics")
+    user_error(capsys, ("pretrain", "--config", TINY, "--set", "model.encoder_depth=7",
+                        "--out", tmp_path / "o"), "model.encoder_depth")
+    user_error(capsys, ("pretrain", "--config", TINY, "--init", tmp_path / "noinit", "--out",
+                        tmp_path / "o"), "noinit")
+    user_error(capsys, ("pretrain", "--config", TINY, "--set", "model.encoder_depth=34", "--init", ckpt,
+                        "--out", tmp_path / "o"), "encoder_depth")
+    user_error(capsys, ("pretrain", "--config", TINY, "--init-encoder", tmp_path / "r18.pth",
+                        "--out", tmp_path / "o"), "r18.pth")
+    user_error(capsys, ("adapt", "--config", TINY, "--checkpoint", tmp_path / "nockpt",
+                        "--out", tmp_path / "o"), "nockpt")
+    user_error(capsys, ("adapt", "--config", TINY, "--set", "model.encoder_depth=34", "--checkpoint",
+                        ckpt, "--out", tmp_path / "o"), "encoder_depth")
+    user_error(capsys, ("adapt", "--config", TINY, "--checkpoint", ckpt, "--out", tmp_path / "o",
+                        "--stream", tmp_path), "--intrinsics")
+    user_error(capsys, ("adapt", "--config", TINY, "--checkpoint", ckpt, "--out", tmp_path / "o",
+                        "--stream", tmp_path, "--intrinsics", "0,1,2,3"), "intrinsics")
     blocker = tmp_path / "file"
     blocker.write_text("")
-    user_error(cli("adapt", "--config", TINY, "--checkpoint", ckpt, "--out", blocker / "sub"),
+    user_error(capsys, ("adapt", "--config", TINY, "--checkpoint", ckpt, "--out", blocker / "sub"),
                "not writable")
-    user_error(cli("evaluate", "--config", TINY, "--checkpoint", tmp_path, "--out", tmp_path / "e"),
+    user_error(capsys, ("evaluate", "--config", TINY, "--checkpoint", tmp_path, "--out", tmp_path / "e"),
                str(tmp_path))
-    user_error(cli("predict", "--checkpoint", ckpt, "--image", tmp_path / "nope.png",
-                   "--out", tmp_path / "p"), "nope.png")
+    user_error(capsys, ("predict", "--checkpoint", ckpt, "--image", tmp_path / "nope.png",
+                        "--out", tmp_path / "p"), "nope.png")
     bad = tmp_path / "bad.png"
     bad.write_bytes(b"not a png")
-    user_error(cli("predict", "--checkpoint", ckpt, "--image", bad, "--out", tmp_path / "p"),
+    user_error(capsys, ("predict", "--checkpoint", ckpt, "--image", bad, "--out", tmp_path / "p"),
                "bad.png")
-    user_error(cli("predict", "--checkpoint", ckpt, "--image", bad, "--size", "0,3",
-                   "--out", tmp_path / "p"), "--size")
-    user_error(cli("convert", tmp_path / "nope.pth", tmp_path / "c"), "nope.pth")
-    user_error(cli("render", "--domain", "mars", "--out", tmp_path / "r"), "mars")
-    user_error(cli("render", "--domain", "source~target:2", "--out", tmp_path / "r"),
+    user_error(capsys, ("predict", "--checkpoint", ckpt, "--image", bad, "--size", "0,3",
+                        "--out", tmp_path / "p"), "--size")
+    user_error(capsys, ("convert", tmp_path / "nope.pth", tmp_path / "c"), "nope.pth")
+    user_error(capsys, ("render", "--domain", "mars", "--out", tmp_path / "r"), "mars")
+    user_error(capsys, ("render", "--domain", "source~target:2", "--out", tmp_path / "r"),
                "source~target:2")
-    user_error(cli("render", "--layout", "coco", "--out", tmp_path / "r"), "coco")
-    user_error(cli("render", "--supersample", "2", "--out", tmp_path / "r"), "supersample")
-    user_error(cli("adapt", "--config", TINY, "--checkpoint", ckpt, "--out", tmp_path / "o",
-                   "--set", "target.supersample=0"), "supersample")
-    user_error(cli("demo", "--config", tmp_path / "none.yaml", "--out", tmp_path / "d"), "none.yaml")
+    user_error(capsys, ("render", "--layout", "coco", "--out", tmp_path / "r"), "coco")
+    user_error(capsys, ("render", "--supersample", "2", "--out", tmp_path / "r"), "supersample")
+    user_error(capsys, ("adapt", "--config", TINY, "--checkpoint", ckpt, "--out", tmp_path / "o",
+                        "--set", "target.supersample=0"), "supersample")
+    user_error(capsys, ("demo", "--config", tmp_path / "none.yaml", "--out", tmp_path / "d",
+                        "--cache", tmp_path / "cache"), "none.yaml")
 
 
-def test_help_has_examples():
-    proc = ok(cli("--help"))
-    assert "codeps-jax demo" in proc.stdout
+def test_pretrain_init_hands_the_checkpoint_to_pretraining(tmp_path, capsys, monkeypatch,
+                                                           untrained_checkpoint):
+    """`--init DIR`: pretraining starts from DIR's variables (that one step from them moves each
+    parameter by at most the learning rate: the slow test above)."""
+    import jax
+
+    from codeps_jax import pretrain
+    from codeps_jax.checkpoint import load_model
+
+    calls = []
+    monkeypatch.setattr(pretrain, "pretrain",
+                        lambda config, out, *, variables=None: calls.append((config, out, variables)))
+    code, out, err = run_main(capsys, "pretrain", "--config", TINY, "--set", "pretrain.steps=7",
+                              "--init", untrained_checkpoint, "--out", tmp_path / "more")
+    assert code == 0, err
+    (config, out_dir, variables), = calls
+    assert config.pretrain.steps == 7 and out_dir == tmp_path / "more"
+    _, saved = load_model(untrained_checkpoint)
+    assert jax.tree.structure(variables) == jax.tree.structure(saved)
+    for a, b in zip(jax.tree.leaves(variables), jax.tree.leaves(saved)):
+        np.testing.assert_array_equal(a, b)
+    calls.clear()
+    assert run_main(capsys, "pretrain", "--config", TINY, "--out", tmp_path / "fresh")[0] == 0
+    assert calls[0][2] is None  # without --init: pretrain's own random initialisation
+
+
+def test_help_has_examples(capsys):
+    code, out, _ = run_main(capsys, "--help")
+    assert code == 0 and "codeps-jax demo" in out
     for command in ("demo", "render", "pretrain", "adapt", "evaluate", "predict", "convert"):
-        proc = ok(cli(command, "--help"))
-        assert "example" in proc.stdout and f"codeps-jax {command}" in proc.stdout
+        code, out, _ = run_main(capsys, command, "--help")
+        assert code == 0 and "example" in out and f"codeps-jax {command}" in out
 
 
-def test_render_writes_a_loadable_layout(tmp_path):
-    ok(cli("render", "--domain", "target", "--frames", 4, "--size", "32,96", "--layout",
-           "kitti360", "--out", tmp_path / "k"))
+def test_render_writes_a_loadable_layout(tmp_path, capsys):
+    code, _, err = run_main(capsys, "render", "--domain", "target", "--frames", 4, "--size", "32,96",
+                            "--layout", "kitti360", "--out", tmp_path / "k")
+    assert code == 0, err
     from codeps_jax.data.datasets import open_dataset
     ds = open_dataset("kitti360", root=str(tmp_path / "k"))
     assert len(ds) == 2 and ds[0].frames.shape == (3, 32, 96, 3)
