@@ -40,24 +40,23 @@ def _run(*args, timeout=1500):
 
 
 @pytest.fixture(scope="module")
-def pretrained(tmp_path_factory):
+def start(tmp_path_factory, untrained_checkpoint):
+    """(root, cache, checkpoint): the runs start from an init + save checkpoint; what is resumed
+    is the online state, whatever the weights."""
     root = tmp_path_factory.mktemp("resume")
-    cache = root / "cache"
-    _run("pretrain", "--config", TINY, "--set", f"cache_dir={cache}", "--set", "pretrain.steps=2",
-         "--out", root / "pretrained")
-    return root, cache
+    return root, root / "cache", untrained_checkpoint
 
 
-def _common(root, cache):
+def _common(root, cache, ckpt):
     return ["--config", TINY, "--set", f"cache_dir={cache}", "--set", "adapt.checkpoint_every=2",
-            "--checkpoint", root / "pretrained", "--max-frames", 14]
+            "--checkpoint", ckpt, "--max-frames", 14]
 
 
 @pytest.fixture(scope="module")
-def straight(pretrained):
+def straight(start):
     """metrics.json and curve.jsonl of the uninterrupted run."""
-    root, cache = pretrained
-    _run("adapt", *_common(root, cache), "--out", root / "straight")
+    root, cache, ckpt = start
+    _run("adapt", *_common(root, cache, ckpt), "--out", root / "straight")
     return (json.loads((root / "straight" / "metrics.json").read_text()),
             (root / "straight" / "curve.jsonl").read_text())
 
@@ -75,19 +74,19 @@ def _wait_for_checkpoint(proc, ckpt_root, frame, rng):
     return None
 
 
-def _assert_resume_equals_straight(root, cache, out, straight):
-    _run("adapt", *_common(root, cache), "--out", out, "--resume")
+def _assert_resume_equals_straight(start, out, straight):
+    _run("adapt", *_common(*start), "--out", out, "--resume")
     assert json.loads((out / "metrics.json").read_text()) == straight[0]
     assert (out / "curve.jsonl").read_text() == straight[1]
 
 
 @pytest.mark.slow
-def test_sigkill_then_resume_equals_uninterrupted(pretrained, straight):
-    root, cache = pretrained
+def test_sigkill_then_resume_equals_uninterrupted(start, straight):
+    root = start[0]
     out = root / "killed"
     rng = random.Random(int(time.time()))
     kill_after = rng.choice([2, 4, 6])  # frames whose checkpoint must exist before the kill
-    proc = subprocess.Popen(_cmd("adapt", *_common(root, cache), "--out", out),
+    proc = subprocess.Popen(_cmd("adapt", *_common(*start), "--out", out),
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     _wait_for_checkpoint(proc, out / "checkpoints", kill_after, rng)
     if proc.poll() is None:
@@ -95,17 +94,17 @@ def test_sigkill_then_resume_equals_uninterrupted(pretrained, straight):
     proc.wait()
     assert not (out / "metrics.json").exists(), "the run finished before it could be killed"
     assert latest_run(out / "checkpoints") is not None
-    _assert_resume_equals_straight(root, cache, out, straight)
+    _assert_resume_equals_straight(start, out, straight)
 
 
 @pytest.mark.slow
-def test_sigterm_saves_a_checkpoint_then_resume_equals_uninterrupted(pretrained, straight):
-    root, cache = pretrained
+def test_sigterm_saves_a_checkpoint_then_resume_equals_uninterrupted(start, straight):
+    root = start[0]
     out = root / "terminated"
     rng = random.Random(int(time.time()) + 1)
     log_path = root / "terminated.log"  # a file, not a pipe that could fill up and block the run
     with open(log_path, "w") as log:
-        proc = subprocess.Popen(_cmd("adapt", *_common(root, cache), "--out", out),
+        proc = subprocess.Popen(_cmd("adapt", *_common(*start), "--out", out),
                                 stdout=subprocess.DEVNULL, stderr=log)
         seen = _wait_for_checkpoint(proc, out / "checkpoints", rng.choice([2, 4]), rng)
         if proc.poll() is None:
@@ -118,12 +117,12 @@ def test_sigterm_saves_a_checkpoint_then_resume_equals_uninterrupted(pretrained,
     # the save finished before the process exited: complete, no temporary directory left over
     assert not [p for p in ckpt_root.iterdir() if ".orbax-checkpoint-tmp" in p.name]
     assert list_checkpoints(ckpt_root)[-1][0] >= seen
-    _assert_resume_equals_straight(root, cache, out, straight)
+    _assert_resume_equals_straight(start, out, straight)
 
 
 @pytest.mark.slow
-def test_corrupt_frames_in_a_folder_stream_are_skipped(pretrained, tmp_path):
-    root, cache = pretrained
+def test_corrupt_frames_in_a_folder_stream_are_skipped(start, tmp_path):
+    _, cache, ckpt = start
     from codeps_jax.data.synthetic import render_sequence
     seq = render_sequence("target", 10, (32, 96), seed=5)
     folder = tmp_path / "frames"
@@ -135,8 +134,8 @@ def test_corrupt_frames_in_a_folder_stream_are_skipped(pretrained, tmp_path):
     (folder / "0007.png").write_bytes(data[: len(data) // 2])     # truncated
     k = seq["intrinsics"]
     out = tmp_path / "out"
-    proc = _run("adapt", "--config", TINY, "--set", f"cache_dir={cache}", "--checkpoint",
-                root / "pretrained", "--out", out, "--stream", folder,
+    proc = _run("adapt", "--config", TINY, "--set", f"cache_dir={cache}", "--checkpoint", ckpt,
+                "--out", out, "--stream", folder,
                 "--intrinsics", ",".join(str(float(v)) for v in k),
                 "--set", "source_val.kind=null")
     metrics = json.loads((out / "metrics.json").read_text())
