@@ -10,6 +10,7 @@ from jax import lax
 from codeps_jax.models.codeps import CoDEPSNet
 from codeps_jax.models.conv import (Conv, conv_general_dilated, conv_implementation,
                                     current_implementation)
+from codeps_jax.models.resnet import TEST_DEPTH
 
 DN = ("NHWC", "HWIO", "NHWC")
 
@@ -83,9 +84,12 @@ def test_gradients_match_xla(h, w, k, stride, depthwise, seed):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
 
 
-def test_network_outputs_and_parameter_gradients_match_xla():
+# The test-only one-block-per-stage ResNet holds every convolution shape of ResNet-18 (each stage's
+# strided first conv, its stride-1 conv, the 1x1 projection); ResNet-18 itself runs with the slow tests.
+@pytest.mark.parametrize("depth", [TEST_DEPTH, pytest.param(18, marks=pytest.mark.slow)])
+def test_network_outputs_and_parameter_gradients_match_xla(depth):
     """The whole CoDEPS network: same parameters, same outputs and gradients under both lowerings."""
-    net = CoDEPSNet(encoder_depth=18, pose_encoder_depth=18)
+    net = CoDEPSNet(encoder_depth=depth, pose_encoder_depth=depth)
     variables = net.init(jax.random.PRNGKey(0), (64, 96))
     params, stats = variables["params"], variables["batch_stats"]
     images = jax.random.uniform(jax.random.PRNGKey(1), (2, 64, 96, 3))
@@ -99,8 +103,11 @@ def test_network_outputs_and_parameter_gradients_match_xla():
         return (jnp.mean(disp * images[..., :1]) + jnp.mean(jnp.sin(logits))
                 + jnp.mean(inst["center"] * inst["offset"][..., :1]))
 
-    ref_v, ref_g = jax.value_and_grad(loss)(params, "xla")
-    ours_v, ours_g = jax.jit(jax.value_and_grad(loss), static_argnums=1)(params, "im2col")
+    # Both jitted (XLA's convolution is the reference either way): eagerly, the reference
+    # dispatches and compiles each operation on its own (60 s against 23 s jitted on 2 cores).
+    grad = jax.jit(jax.value_and_grad(loss), static_argnums=1)
+    ref_v, ref_g = grad(params, "xla")
+    ours_v, ours_g = grad(params, "im2col")
     np.testing.assert_allclose(ours_v, ref_v, rtol=1e-5)
     for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(ours_g), jax.tree.leaves(ref_g)):
         scale = float(jnp.max(jnp.abs(b))) + 1e-12
