@@ -18,7 +18,7 @@ from codeps_jax.models.codeps import (MODULES, CoDEPSNet, axis_angle_to_matrix, 
                                       transformation_from_parameters)
 from codeps_jax.models.heads import (resize_bilinear_align_corners, resize_bilinear_half_pixel,
                                      upsample_nearest_2x)
-from codeps_jax.models.resnet import feature_channels
+from codeps_jax.models.resnet import TEST_DEPTH, feature_channels
 
 POSE = ("pose_encoder", "pose_head")
 
@@ -139,16 +139,71 @@ def test_output_shapes_deep_encoders(depth):
     assert variables["params"]["depth_head"]["upconvs_0_4"]["kernel"].shape == (3, 3, 2048, 256)
 
 
-def test_jit_matches_eager():
-    # The networks are jitted throughout this file; these are the pieces with index arithmetic
-    # (gathers for align_corners, Rodrigues) where tracing could change the result.
+def _numpy_resize_align_corners(x, out_hw):
+    """Bilinear resize with align_corners=True, pixel by pixel: src = dst * (in - 1) / (out - 1)."""
+    b, h, w, c = x.shape
+    oh, ow = out_hw
+    out = np.zeros((b, oh, ow, c), np.float64)
+    for i in range(oh):
+        for j in range(ow):
+            y, xx = i * (h - 1) / (oh - 1), j * (w - 1) / (ow - 1)
+            y0, x0 = int(np.floor(y)), int(np.floor(xx))
+            y1, x1 = min(y0 + 1, h - 1), min(x0 + 1, w - 1)
+            dy, dx = y - y0, xx - x0
+            out[:, i, j] = ((1 - dy) * (1 - dx) * x[:, y0, x0] + (1 - dy) * dx * x[:, y0, x1]
+                            + dy * (1 - dx) * x[:, y1, x0] + dy * dx * x[:, y1, x1])
+    return out
+
+
+def _numpy_pose_matrix(axisangle, translation):
+    """[R | t] from a rotation vector (Rodrigues: cos θ I + sin θ [k]x + (1 - cos θ) k kᵀ)."""
+    theta = np.linalg.norm(axisangle)
+    k = axisangle / theta
+    cross = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    m = np.eye(4)
+    m[:3, :3] = np.cos(theta) * np.eye(3) + np.sin(theta) * cross + (1 - np.cos(theta)) * np.outer(k, k)
+    m[:3, 3] = translation
+    return m
+
+
+def test_index_arithmetic_matches_independent_numpy_under_jit():
+    # The pieces with index arithmetic (gathers for align_corners, Rodrigues), jitted as the
+    # networks run them, against pixel-by-pixel and matrix-inverse references in numpy.
     rng = np.random.default_rng(1)
-    x = jnp.asarray(rng.normal(size=(2, 5, 7, 3)), jnp.float32)
-    aa, t = (jnp.asarray(rng.normal(size=(3, 3)), jnp.float32) for _ in range(2))
-    resize = lambda x: resize_bilinear_align_corners(x, (9, 13))  # noqa: E731
-    np.testing.assert_allclose(resize(x), jax.jit(resize)(x), rtol=1e-6, atol=1e-6)
-    to_prev = lambda a, b: transformation_from_parameters(a, b, invert=True)  # noqa: E731
-    np.testing.assert_allclose(to_prev(aa, t), jax.jit(to_prev)(aa, t), rtol=1e-6, atol=1e-6)
+    x = rng.normal(size=(2, 5, 7, 3)).astype(np.float32)
+    aa, t = (rng.normal(size=(3, 3)).astype(np.float32) for _ in range(2))
+    resized = jax.jit(lambda x: resize_bilinear_align_corners(x, (9, 13)))(x)
+    np.testing.assert_allclose(resized, _numpy_resize_align_corners(x, (9, 13)), atol=1e-5)
+    to_next = jax.jit(transformation_from_parameters)(aa, t)
+    to_prev = jax.jit(lambda a, b: transformation_from_parameters(a, b, invert=True))(aa, t)
+    for i in range(3):
+        expected = _numpy_pose_matrix(aa[i].astype(np.float64), t[i].astype(np.float64))
+        np.testing.assert_allclose(to_next[i], expected, atol=1e-5)
+        np.testing.assert_allclose(to_prev[i], np.linalg.inv(expected), atol=1e-5)
+
+
+def test_the_test_only_resnet_is_resnet18_with_one_block_per_stage_and_unreachable():
+    """TEST_DEPTH: ResNet-18's channels, names and shapes with one block per stage; no config and
+    no checkpoint can ask for it."""
+    from codeps_jax.config import from_dict
+    from codeps_jax.errors import ConfigError
+
+    tiny = CoDEPSNet(encoder_depth=TEST_DEPTH, pose_encoder_depth=TEST_DEPTH).abstract_variables()
+    full = CoDEPSNet(encoder_depth=18, pose_encoder_depth=18).abstract_variables()
+    for module in ("encoder", "pose_encoder"):
+        blocks = {k for k in tiny["params"][module] if k.startswith("layer")}
+        assert blocks == {f"layer{i}_0" for i in range(1, 5)}
+        for name, sub in tiny["params"][module].items():
+            assert jax.tree.map(jnp.shape, sub) == jax.tree.map(jnp.shape, full["params"][module][name])
+    for module in ("depth_head", "semantic_head", "instance_head", "pose_head"):
+        assert jax.tree.map(jnp.shape, tiny["params"][module]) == jax.tree.map(
+            jnp.shape, full["params"][module])
+    assert feature_channels(TEST_DEPTH) == feature_channels(18)
+    with pytest.raises(ConfigError, match="model.encoder_depth"):
+        from_dict({"model": {"encoder_depth": TEST_DEPTH}})
+    arch = {**architecture_of(CoDEPSNet(encoder_depth=18)), "encoder_depth": TEST_DEPTH}
+    with pytest.raises(CheckpointError, match="encoder_depth"):
+        net_from_architecture(arch)
 
 
 def test_pose_identity_ordering_and_eval_stats(small, frames):
