@@ -12,7 +12,6 @@ protocol-1 metrics. Warm-up (compile) is excluded and reported separately.
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import platform
 import resource
@@ -119,7 +118,7 @@ def breakdown(net, variables, batch, adapt, iters):
 
     def mixing(key, src_u8, src_sem, src_k, tgt, tgt_k):
         pseudo = jnp.zeros(tgt.shape[:3], jnp.int32)
-        return steps._mixed_images(key, source_t=src_u8, source_sem=src_sem, source_k=src_k,
+        return steps.mixed_images(key, source_t=src_u8, source_sem=src_sem, source_k=src_k,
                                    mix_targets=tgt, mix_target_labels=pseudo, target_k=tgt_k,
                                    mixing=adapt.mixing, jitter=adapt.color_jitter)
 

@@ -101,10 +101,10 @@ def main(argv=None) -> dict:
     for ckpt in args.checkpoint:
         net, var = load_model(Path(ckpt))
         params, stats = var["params"], var["batch_stats"]
-        feats, _ = steps._encode(net, params, stats, jnp.asarray(frames[:, 1]), False)
+        feats, _ = steps.encode_frames(net, params, stats, jnp.asarray(frames[:, 1]), False)
         _, depth = net.depth(params["depth_head"], feats)
         depth = np.asarray(depth)
-        pred_T = np.asarray(steps._poses(net, params, stats, jnp.asarray(frames), False)[0])
+        pred_T = np.asarray(steps.pair_poses(net, params, stats, jnp.asarray(frames), False)[0])
         scale = float(np.median(gt_depth[..., 0][has_depth]) / np.median(depth[..., 0][has_depth]))
         row = {
             "abs_rel": abs_rel(depth, seq["depth"][ts]),

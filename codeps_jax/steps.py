@@ -47,7 +47,7 @@ def intrinsics(k: jax.Array) -> Intrinsics:
     return Intrinsics(fx=k[..., 0], fy=k[..., 1], cx=k[..., 2], cy=k[..., 3])
 
 
-def _jitter(key: jax.Array, triplets: jax.Array, s: ColorJitterConfig) -> jax.Array:
+def jitter_triplets(key: jax.Array, triplets: jax.Array, s: ColorJitterConfig) -> jax.Array:
     """float [B, 3, H, W, 3] -> same; one set of factors per sample, shared by its frames."""
     return image_ops.color_jitter(key, triplets, brightness=s.brightness, contrast=s.contrast,
                                   saturation=s.saturation, hue=s.hue)
@@ -96,7 +96,8 @@ def _weighted_mean(values: jax.Array, weights: jax.Array) -> jax.Array:
     return jnp.sum(values * weights) / jnp.maximum(jnp.sum(weights), 1e-6)
 
 
-def _encode(net, params, batch_stats, images, train):
+def encode_frames(net, params, batch_stats, images, train):
+    """The encoder's five stage features of images float [B, H, W, 3], and its new batch stats."""
     return net.encode(params["encoder"], batch_stats["encoder"], images, train=train)
 
 
@@ -104,8 +105,8 @@ def _pose_vars(tree):
     return {"pose_encoder": tree["pose_encoder"], "pose_head": tree["pose_head"]}
 
 
-def _poses(net, params, batch_stats, triplets, train):
-    """float [B, 3, H, W, 3] -> (poses [B, 2, 4, 4], new pose batch stats)."""
+def pair_poses(net, params, batch_stats, triplets, train):
+    """float [B, 3, H, W, 3] -> (poses [B, 2, 4, 4] (t->t-1, t->t+1), new pose batch stats)."""
     (to_prev, to_next), stats = net.poses(_pose_vars(params), _pose_vars(batch_stats),
                                           triplets[:, 0], triplets[:, 1], triplets[:, 2],
                                           train=train)
@@ -148,7 +149,7 @@ def predict(net: CoDEPSNet, params: Mapping, batch_stats: Mapping, images: jax.A
 
     Also returns `features` float [B, C], the pooled last-stage encoder features.
     """
-    feats, _ = _encode(net, params, batch_stats, to_float(images), False)
+    feats, _ = encode_frames(net, params, batch_stats, to_float(images), False)
     out = predict_panoptic(net, params, batch_stats, feats, post)
     out["features"] = pooled_features(feats)
     return out
@@ -175,7 +176,7 @@ def pseudo_labels(logits: jax.Array, confidence_threshold: float = 0.0) -> jax.A
     return jnp.where(confident, labels, IGNORE_LABEL)
 
 
-def _mixed_images(key, *, source_t, source_sem, source_k, mix_targets, mix_target_labels,
+def mixed_images(key, *, source_t, source_sem, source_k, mix_targets, mix_target_labels,
                   target_k, mixing: MixingConfig, jitter: ColorJitterConfig,
                   mix_references=None):
     """Cross-domain mixing (paper Sec. III-C): returns (images float [M, Hs, Ws, 3], labels [M, Hs, Ws]).
@@ -197,7 +198,7 @@ def _mixed_images(key, *, source_t, source_sem, source_k, mix_targets, mix_targe
         styled = image_ops.match_histograms(source_t, references)
     else:
         styled = source_t
-    styled = _jitter(k_jit, to_float(styled)[:, None], jitter)[:, 0]
+    styled = jitter_triplets(k_jit, to_float(styled)[:, None], jitter)[:, 0]
     # 2. the target image seen through the source camera (constant depth).
     warped, warped_labels = image_ops.warp_to_camera(
         mix_targets, mix_target_labels, intrinsics(target_k), intrinsics(source_k), (hs, ws),
@@ -262,8 +263,8 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
         source = jnp.zeros((0,) + batch["source"].shape[1:], jnp.float32)
 
     # Network inputs: online as is, replay colour-jittered (one draw per triplet).
-    group_t = jnp.concatenate([online, _jitter(k_jit_t, target, adapt.color_jitter)], axis=0)
-    group_s = _jitter(k_jit_s, source, adapt.color_jitter) if ns else source
+    group_t = jnp.concatenate([online, jitter_triplets(k_jit_t, target, adapt.color_jitter)], axis=0)
+    group_s = jitter_triplets(k_jit_s, source, adapt.color_jitter) if ns else source
     # What the photometric and smoothness losses compare: the network inputs (the release) or
     # the un-jittered frames.
     if loss.photometric.jittered_targets:
@@ -274,7 +275,7 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
 
     # The frozen encoder sees frame t of every sample once; student and EMA model share it.
     p0, stats0 = state.params, state.batch_stats
-    feats_t0, _ = _encode(net, p0, stats0, group_t[:, 1], False)
+    feats_t0, _ = encode_frames(net, p0, stats0, group_t[:, 1], False)
     feats_t0 = jax.tree.map(jax.lax.stop_gradient, feats_t0)
 
     # EMA predictions before the update: protocol 1 on the online frame, and pseudo-labels.
@@ -299,7 +300,7 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
         # the source image is styled like the un-jittered target image (the release)
         plain_t = jnp.concatenate([batch["online"][None, 1], batch["target"][:, 1]], axis=0)
         mix_labels = pseudo[idx]
-        mixed, mixed_labels = _mixed_images(
+        mixed, mixed_labels = mixed_images(
             k_mix, source_t=batch["source"][:m, 1], source_sem=batch["source_semantic"][:m],
             source_k=batch["source_k"][:m], mix_targets=mix_targets,
             mix_target_labels=mix_labels, target_k=k_t[idx], mixing=adapt.mixing,
@@ -309,7 +310,7 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
         group_sem = group_s[:, 1]
     feats_s0 = None
     if ns:
-        feats_s0, _ = _encode(net, p0, stats0, group_sem, False)
+        feats_s0, _ = encode_frames(net, p0, stats0, group_sem, False)
         feats_s0 = jax.tree.map(jax.lax.stop_gradient, feats_s0)
 
     # Motion gate bookkeeping (the window holds magnitudes of past non-gated online frames).
@@ -320,9 +321,9 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
         p = {**p0, **tp}
         stats = dict(stats0)
         if "encoder" in trainable:  # GUDA-style variant: the shared encoder learns from depth
-            feats_t, st = _encode(net, p, stats, group_t[:, 1], True)
+            feats_t, st = encode_frames(net, p, stats, group_t[:, 1], True)
             stats["encoder"] = st
-            feats_s = _encode(net, p, stats, group_sem, True)[0] if ns else None
+            feats_s = encode_frames(net, p, stats, group_sem, True)[0] if ns else None
         else:
             feats_t, feats_s = feats_t0, feats_s0
         # The pose network runs on each group in its own pass, in the release's order: source
@@ -332,14 +333,14 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
         # update is dropped.
         train_pose = "pose_encoder" in trainable
         if ns:
-            poses_s, st = _poses(net, p, stats, group_s, train_pose)
+            poses_s, st = pair_poses(net, p, stats, group_s, train_pose)
             if train_pose:
                 stats.update(st)
-        poses_t, st = _poses(net, p, stats, group_t[:1], train_pose)
+        poses_t, st = pair_poses(net, p, stats, group_t[:1], train_pose)
         if train_pose:
             stats.update(st)
         if nt:
-            poses_r, st = _poses(net, p, stats, group_t[1:], train_pose)
+            poses_r, st = pair_poses(net, p, stats, group_t[1:], train_pose)
             if train_pose:
                 stats.update(select_tree(jnp.any(target_valid > 0), st, _pose_vars(stats)))
             poses_t = jnp.concatenate([poses_t, poses_r], axis=0)
@@ -460,15 +461,15 @@ def pretrain_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoD
         if pose_supervised:
             motion = pick(geometry.mirror_motion(motion), motion)
         k = k.at[:, 2].set(jnp.where(flip, f.intrinsics.cx, k[:, 2]))
-    inputs = _jitter(k_jit, frames, pretrain.color_jitter)
+    inputs = jitter_triplets(k_jit, frames, pretrain.color_jitter)
     # the losses compare the jittered network inputs (the release) or the un-jittered frames
     loss_frames = inputs if loss.photometric.jittered_targets else frames
 
     def loss_fn(params):
         stats = dict(state.batch_stats)
-        feats, stats["encoder"] = _encode(net, params, stats, inputs[:, 1], True)
+        feats, stats["encoder"] = encode_frames(net, params, stats, inputs[:, 1], True)
         disp, depth = net.depth(params["depth_head"], feats)
-        poses, st = _poses(net, params, stats, inputs, True)
+        poses, st = pair_poses(net, params, stats, inputs, True)
         stats.update(st)
         pe, sm = photometric_and_smoothness(loss_frames, depth, disp, k, poses, k_noise,
                                             loss.photometric)

@@ -224,7 +224,7 @@ def test_mixed_images_paste_target_cells_onto_the_styled_source(histogram_matchi
     k_s = np.tile([20.0, 20.0, 15.5, 7.5], (m, 1)).astype(np.float32)
     k_t = np.tile([20.0, 20.0, 23.5, 7.5], (m, 1)).astype(np.float32)
     mixing = MixingConfig(histogram_matching=histogram_matching)
-    images, labels = jax.jit(functools.partial(steps._mixed_images, mixing=mixing,
+    images, labels = jax.jit(functools.partial(steps.mixed_images, mixing=mixing,
                                                jitter=NO_JITTER))(
         jax.random.PRNGKey(2), source_t=source, source_sem=source_sem, source_k=k_s,
         mix_targets=jnp.asarray(target, jnp.float32) / 255, mix_target_labels=pseudo, target_k=k_t,
@@ -256,7 +256,7 @@ def test_mixed_images_with_the_releases_cells_and_padding():
     k_t = np.tile([20.0, 20.0, 11.5, 7.5], (m, 1)).astype(np.float32)
     for exact, ignore in ((True, True), (False, False)):
         mixing = MixingConfig(exact_cells=exact, ignore_out_of_view=ignore)
-        _, labels = jax.jit(functools.partial(steps._mixed_images, mixing=mixing,
+        _, labels = jax.jit(functools.partial(steps.mixed_images, mixing=mixing,
                                               jitter=ColorJitterConfig()))(
             jax.random.PRNGKey(3), source_t=source, source_sem=source_sem, source_k=k,
             mix_targets=jnp.asarray(target, jnp.float32) / 255, mix_target_labels=pseudo,
@@ -280,8 +280,8 @@ def _network_inputs(state, batch, jitter=ADAPT.color_jitter):
     _, k_jit_t, k_jit_s, _, _ = jax.random.split(jax.random.fold_in(state.key, state.step), 5)
     refs = np.broadcast_to(batch["online"][1], (len(batch["source"]),) + batch["online"].shape[1:])
     source = _float(jax.jit(steps.match_triplets)(batch["source"], refs))
-    return (_float(batch["online"])[None], steps._jitter(k_jit_t, _float(batch["target"]), jitter),
-            steps._jitter(k_jit_s, source, jitter))
+    return (_float(batch["online"])[None], steps.jitter_triplets(k_jit_t, _float(batch["target"]), jitter),
+            steps.jitter_triplets(k_jit_s, source, jitter))
 
 
 def _pose_bn1_moments(kernel, triplets):
@@ -404,14 +404,14 @@ def test_adaptation_losses_and_mixes_see_the_images_the_release_uses(monkeypatch
     frames; each mix styles its source image like the *un-jittered* target frame t and pastes the
     jittered one (mix 1 targets target-replay slot 0)."""
     recorded = []
-    mixed_images = steps._mixed_images
+    mixed_images = steps.mixed_images
 
     def recording(key, **kw):
         jax.debug.callback(lambda r, t: recorded.append((np.asarray(r), np.asarray(t))),
                            kw["mix_references"], kw["mix_targets"])
         return mixed_images(key, **kw)
 
-    monkeypatch.setattr(steps, "_mixed_images", recording)
+    monkeypatch.setattr(steps, "mixed_images", recording)
     net, tx = _FixedNet(), make_optimizer(1e-3)
     state = _fixed_state(tx, ADAPT.trainable.modules())
     batch = make_batch(np.random.default_rng(9), valid=(1.0, 0.0))
@@ -463,7 +463,7 @@ def test_pretraining_losses_compare_the_jittered_frames(jittered_targets):
                                          loss=loss))(state, batch)
     _, k_jit, k_noise = jax.random.split(jax.random.fold_in(state.key, state.step), 3)
     frames = _float(batch["frames"])
-    jittered = steps._jitter(k_jit, frames, pretrain.color_jitter)
+    jittered = steps.jitter_triplets(k_jit, frames, pretrain.color_jitter)
     assert float(jnp.abs(jittered - frames).max()) > 0.05
     want, other = ([np.mean(t) for t in _reference_terms(net, state.params, (x,), (batch["k"],),
                                                          (k_noise,))]
