@@ -26,7 +26,6 @@ image size at the default counts) is compiled once. Timings are medians over --i
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics

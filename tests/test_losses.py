@@ -20,7 +20,7 @@ def _camera():
     return Intrinsics.from_values([20.0, 24.0], [19.0, 22.0], [15.3, 16.1], [7.4, 7.9])
 
 
-def pair_poses(rng):
+def _random_poses(rng):
     """[B, 2, 4, 4]: small random rotations about y and translations."""
     T = np.tile(np.eye(4, dtype=np.float32), (B, 2, 1, 1))
     for b in range(B):
@@ -201,7 +201,7 @@ def test_photometric_loss_matches_a_monodepth2_reference(num_scales, downscale):
     target = _smooth_images(rng, (B, H, W, 3))
     neighbours = _smooth_images(rng, (B, 2, H, W, 3))
     depth = rng.uniform(2.0, 20.0, size=(B, H, W, 1)).astype(np.float32)
-    T = pair_poses(rng)
+    T = _random_poses(rng)
     expected = _torch_photometric(target, neighbours, depth, _camera(), T, num_scales, downscale)
     got = _photometric(target, neighbours, depth, _camera(), T, jax.random.PRNGKey(1), num_scales=num_scales,
                        downscale=downscale)
@@ -219,7 +219,7 @@ def _warp_inputs(seed):
     target = _smooth_images(rng, (B, H, W, 3))
     neighbours = _smooth_images(rng, (B, 2, H, W, 3))
     depth = rng.uniform(2.0, 20.0, size=(B, H, W, 1)).astype(np.float32)
-    return target, neighbours, depth, pair_poses(rng)
+    return target, neighbours, depth, _random_poses(rng)
 
 
 def test_photometric_loss_defaults_to_the_bilinear_pyramid_and_rejects_other_rules():
@@ -252,7 +252,7 @@ def test_photometric_loss_has_gradients_for_depth_and_pose():
     target = _smooth_images(rng, (B, H, W, 3))
     neighbours = _smooth_images(rng, (B, 2, H, W, 3))
     depth = rng.uniform(2.0, 20.0, size=(B, H, W, 1)).astype(np.float32)
-    T = pair_poses(rng)
+    T = _random_poses(rng)
 
     def total(d, t):
         per_sample = losses.photometric_loss(target, neighbours, d, _camera(), t, jax.random.PRNGKey(0), num_scales=1)
@@ -294,7 +294,7 @@ def test_photometric_and_smoothness_passes_the_downscale_setting(downscale):
     frames = _smooth_images(rng, (B, 3, H, W, 3))
     depth = rng.uniform(2.0, 20.0, size=(B, H, W, 1)).astype(np.float32)
     k = np.array([[20.0, 19.0, 15.3, 7.4], [24.0, 22.0, 16.1, 7.9]], np.float32)
-    T = pair_poses(rng)
+    T = _random_poses(rng)
     key = jax.random.PRNGKey(4)
     photometric = PhotometricConfig(num_scales=3, downscale=downscale)
     pe, _ = jax.jit(steps.photometric_and_smoothness, static_argnums=6)(frames, depth, 1.0 / depth, k, T, key,
@@ -456,7 +456,7 @@ def test_photometric_loss_is_non_negative_and_bounded(seed):
     target = rng.uniform(size=(B, H, W, 3)).astype(np.float32)
     neighbours = rng.uniform(size=(B, 2, H, W, 3)).astype(np.float32) ** rng.uniform(0.3, 3)
     depth = rng.uniform(0.1, 100.0, size=(B, H, W, 1)).astype(np.float32)
-    T = pair_poses(rng)
+    T = _random_poses(rng)
     loss = np.asarray(_photometric(target, neighbours, depth, _camera(), T, jax.random.PRNGKey(seed), num_scales=3))
     # >= 0 up to the 1e-5 tie-break noise; each per-pixel error is <= 0.85 + 0.15 = 1, so the
     # scale-weighted average is <= mean(1, 1/2, 1/4).
@@ -491,7 +491,7 @@ def test_supervised_depth_loss_without_known_pixels_is_zero_and_checks_shapes():
 
 def test_supervised_pose_loss_known_answer_and_shapes():
     rng = np.random.default_rng(0)
-    T = pair_poses(rng)
+    T = _random_poses(rng)
     assert float(losses.supervised_pose_loss(T, T)) == 0.0
     shifted = T.copy()
     shifted[:, :, 0, 3] += 0.6  # 0.6 m sideways in every transform: 1 of 12 entries

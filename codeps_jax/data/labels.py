@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from codeps_jax.classes import CLASS_NAMES, IGNORE_LABEL, LABEL_DIVISOR, NUM_CLASSES, THING_IDS
+from codeps_jax.classes import CLASS_NAMES, IGNORE_LABEL, LABEL_DIVISOR, THING_IDS
 
 __all__ = [
     "CLASS_NAMES", "THING_IDS", "IGNORE", "CITYSCAPES_TO_OURS", "KITTI360_TO_OURS",
