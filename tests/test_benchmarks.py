@@ -17,6 +17,11 @@ ROOT = Path(__file__).resolve().parents[1]
 BENCH = ROOT / "benchmarks"
 TIMEOUT_S = 1800  # a ResNet-18 step compiles in 1-3 min on a 2-core CPU; a script compiles 1-3
 
+# The scripts import the codeps_jax of this checkout (a script's own folder, not the working
+# directory, heads sys.path, so an installed copy elsewhere would win otherwise).
+ENV = dict(os.environ,
+           PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
+
 ADAPT_KEYS = {"target_size", "source_size", "encoder", "device", "median_s", "min_s", "max_s",
               "compile_s", "peak_rss_gb", "breakdown"}
 
@@ -38,7 +43,7 @@ class _Benchmarks:
         log = open(self.out / f"{name}.log", "w")
         self.procs[name] = subprocess.Popen(
             [sys.executable, str(BENCH / f"{name}.py"), *args, "--json", str(self.json(name))],
-            cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ))
+            cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=ENV)
         log.close()
 
     def json(self, name: str) -> Path:
@@ -141,7 +146,7 @@ def test_photometric_floor_ranks_the_truth_first_and_scores_a_checkpoint(tmp_pat
     proc = subprocess.run(
         [sys.executable, str(BENCH / "photometric_floor.py"), "--size", "32,96", "--frames", "10",
          "--max-triplets", "3", "--checkpoint", str(model), "--json", str(out)],
-        cwd=ROOT, capture_output=True, text=True, timeout=TIMEOUT_S)
+        cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=TIMEOUT_S)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
     r = json.loads(out.read_text())
     assert r["size"] == [32, 96] and 1 <= r["triplets"] <= 3
