@@ -32,24 +32,10 @@ def panoptic_targets(sample: Sample, config: Config) -> dict[str, np.ndarray]:
                             small_instance_weight=il.small_instance_weight)
 
 
-def target_spec(hw: tuple[int, int], with_semantic: bool = False) -> dict:
-    """Target-buffer items: frames and intrinsics; the labels too for the ground-truth mixing."""
+def target_spec(hw: tuple[int, int]) -> dict:
+    """Target-buffer items: frames and intrinsics."""
     h, w = hw
-    spec = {"frames": ((3, h, w, 3), np.uint8), "intrinsics": ((4,), np.float32)}
-    if with_semantic:
-        spec["semantic"] = ((h, w), np.uint8)
-    return spec
-
-
-def _ground_truth_mixing(config: Config) -> bool:
-    return config.adapt.mixing.target_labels == "ground_truth"
-
-
-def _target_labels(sample: Sample) -> np.ndarray:
-    if sample.semantic is None:
-        raise UserError(f"adapt.mixing.target_labels=ground_truth needs labelled target frames; "
-                        f"frame {sample.name!r} has no semantic labels")
-    return sample.semantic
+    return {"frames": ((3, h, w, 3), np.uint8), "intrinsics": ((4,), np.float32)}
 
 
 def source_spec(hw: tuple[int, int]) -> dict:
@@ -88,10 +74,13 @@ def build_source_buffer(config: Config, source: Any, hw: tuple[int, int]) -> Sou
     return buffer
 
 
-def make_target_buffer(config: Config, hw: tuple[int, int], feature_dim: int) -> TargetBuffer:
-    """The empty target buffer of the config, at feed size `hw`, for pooled features of `feature_dim`."""
+def make_target_buffer(config: Config, hw: tuple[int, int], feature_dim: int,
+                       spec: dict | None = None) -> TargetBuffer:
+    """The empty target buffer of the config, at feed size `hw`, for pooled features of
+    `feature_dim`; its items are `target_spec(hw)` unless `spec` says otherwise (an experiment
+    that stores more of each frame)."""
     rb = config.replay_buffer
-    spec = target_spec(hw, with_semantic=_ground_truth_mixing(config))
+    spec = target_spec(hw) if spec is None else spec
     capacity = effective_capacity(rb.target_size, spec, rb.max_bytes)
     if capacity < 1:
         raise UserError(f"replay_buffer.max_bytes={rb.max_bytes} leaves room for no target frame")
@@ -101,12 +90,9 @@ def make_target_buffer(config: Config, hw: tuple[int, int], feature_dim: int) ->
 
 def target_item(sample: Sample, hw: tuple[int, int], config: Config) -> dict:
     """What the target buffer stores of an online frame: the frame at the buffer's size `hw`
-    (stages may stream at other sizes), its intrinsics, and its labels for the ground-truth mixing."""
+    (stages may stream at other sizes) and its intrinsics."""
     buffered = resize_sample(sample, hw)
-    item = {"frames": buffered.frames, "intrinsics": intrinsics_array(buffered)}
-    if _ground_truth_mixing(config):
-        item["semantic"] = _target_labels(buffered)
-    return item
+    return {"frames": buffered.frames, "intrinsics": intrinsics_array(buffered)}
 
 
 def assemble_batch(sample: Sample, target_buffer: TargetBuffer, source_buffer: SourceBuffer,
@@ -126,22 +112,14 @@ def assemble_batch(sample: Sample, target_buffer: TargetBuffer, source_buffer: S
                                                        "intrinsics": np.zeros((0, 4), np.float32)}
     if len(t_idx) and tgt["frames"].shape[2:4] != sample.frames.shape[1:3]:
         # replay frames of an earlier stage (S -> T1 -> T2) at another size: fit them to this one
-        labels = tgt.get("semantic", [None] * len(t_idx))
-        fitted = [resize_sample(Sample(frames=f, intrinsics=tuple(float(v) for v in kk),
-                                       semantic=sem), sample.hw)
-                  for f, kk, sem in zip(tgt["frames"], tgt["intrinsics"], labels)]
+        fitted = [resize_sample(Sample(frames=f, intrinsics=tuple(float(v) for v in kk)), sample.hw)
+                  for f, kk in zip(tgt["frames"], tgt["intrinsics"])]
         tgt = {"frames": np.stack([r.frames for r in fitted]),
-               "intrinsics": np.stack([intrinsics_array(r) for r in fitted]),
-               **({"semantic": np.stack([r.semantic for r in fitted])} if "semantic" in tgt else {})}
+               "intrinsics": np.stack([intrinsics_array(r) for r in fitted])}
     pad = nt - len(t_idx)
     batch["target"] = np.concatenate([tgt["frames"], np.repeat(sample.frames[None], pad, 0)])
     batch["target_k"] = np.concatenate([tgt["intrinsics"], np.repeat(k[None], pad, 0)])
     batch["target_valid"] = np.concatenate([np.ones(len(t_idx)), np.zeros(pad)]).astype(np.float32)
-    if _ground_truth_mixing(config):  # the labels the mixes paste: online frame, target replay 0
-        online_labels = _target_labels(sample)
-        rows = [online_labels] + ([tgt["semantic"][0] if len(t_idx) else online_labels]
-                                  if nt else [])
-        batch["mix_ground_truth"] = np.stack(rows).astype(np.uint8)
     if ns:
         src = source_buffer.get(source_buffer.sample(ns))
     else:  # baselines without source replay: empty, fixed-shape placeholders

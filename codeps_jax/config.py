@@ -168,10 +168,6 @@ class MixingConfig:
     confidence_threshold: float = 0.0
     # Style transfer of each mix's source image to its target image (the paper's first step).
     histogram_matching: bool = True
-    # Labels of the pasted target pixels: "ema" (the EMA model's pseudo-labels: the method) or
-    # "ground_truth" (the stream's own labels: a diagnostic upper bound of the mixing, not an
-    # online method; the target buffer then keeps each frame's labels too).
-    target_labels: str = "ema"
     # true: the cells tile the image exactly; false: the release's cells, one pixel short on the
     # bottom and right (an exclusive bound used as an inclusive one).
     exact_cells: bool = True
@@ -267,8 +263,6 @@ class Config:
              self.losses.photometric.downscale in ("bilinear", "area")),
             ("eval.panoptic_ground_truth",
              self.eval.panoptic_ground_truth in ("panopticapi", "release")),
-            ("adapt.mixing.target_labels",
-             self.adapt.mixing.target_labels in ("ema", "ground_truth")),
             ("adapt.mixing.confidence_threshold",
              0.0 <= self.adapt.mixing.confidence_threshold <= 1.0),
             ("replay_buffer.source_sampling", self.replay_buffer.source_sampling in ("rcs", "random")),

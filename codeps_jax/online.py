@@ -22,8 +22,8 @@ import numpy as np
 import optax
 from tqdm import tqdm
 
-from codeps_jax import report, steps
-from codeps_jax.batches import assemble_batch, build_source_buffer, make_target_buffer, target_item
+from codeps_jax import batches, report, steps
+from codeps_jax.batches import build_source_buffer
 from codeps_jax.buffers import SourceBuffer, TargetBuffer
 from codeps_jax.checkpoint import architecture_of, save_model
 from codeps_jax.config import Config, StageConfig
@@ -85,6 +85,7 @@ class _Run:
       curve, skipped, finished: per-frame points, skipped frames' reasons, finished stages' results.
       stage_index, position: where the run is: stage and frames consumed within it.
       ckpt_root, n_frames, offsets: checkpoint folder, frames of all stages, global frame tags.
+      batching: where the target buffer, its items and the batches come from (see `adapt`).
     """
 
     config: Config
@@ -108,6 +109,7 @@ class _Run:
     finished: list = dataclasses.field(default_factory=list)
     stage_index: int = 0
     position: int = 0
+    batching: Any = batches
 
 
 def _stages(config: Config) -> tuple[StageConfig, ...]:
@@ -119,7 +121,8 @@ def _stages(config: Config) -> tuple[StageConfig, ...]:
 
 def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, resume: bool = False,
           max_frames: int | None = None, stream: str | None = None, method: str | None = None,
-          source=None, source_val=None, target=None, show_progress: bool = True) -> dict:
+          source=None, source_val=None, target=None, show_progress: bool = True,
+          batching: Any = batches) -> dict:
     """Runs the online adaptation (or "only source" with adapt.updates=false) and protocols 1-3.
 
     With `stages`, the domains are visited in order (S -> T1 -> T2); the train state and both
@@ -128,6 +131,10 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
     Writes metrics.json, curve.jsonl, table.md, a TensorBoard log and pictures into `out_dir`, and
     checkpoints of the whole online state every `adapt.checkpoint_every` frames (and on SIGTERM /
     SIGINT). Returns the metrics object.
+
+    `batching` provides `make_target_buffer`, `target_item` and `assemble_batch` with the
+    signatures of codeps_jax.batches (the default, the method): a hook for experiments that store
+    more of each frame and hand the step more (experiments/ground_truth_mixing.py).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -136,7 +143,7 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
         raise UserError("--stream replaces the target of a single-stage run; the config has stages")
     streams = _open_streams(config, stages, target, stream, max_frames)
     run = _start_run(config, net, variables, method or config.method, stages, streams, source,
-                     out_dir / "checkpoints")
+                     out_dir / "checkpoints", batching)
     if resume:
         _restore(run)
     with _CaughtSignals() as signals:
@@ -173,7 +180,7 @@ def _open_streams(config: Config, stages: tuple[StageConfig, ...], target, strea
 
 def _start_run(config: Config, net: CoDEPSNet, variables: dict, method: str,
                stages: tuple[StageConfig, ...], streams: list[_StageStream], source,
-               ckpt_root: Path) -> _Run:
+               ckpt_root: Path, batching: Any = batches) -> _Run:
     """The run at its first frame: a fresh train state, the source buffer filled, the target
     buffer (at the first stage's size) empty."""
     hw_buffer = streams[0].hw
@@ -190,8 +197,8 @@ def _start_run(config: Config, net: CoDEPSNet, variables: dict, method: str,
             hw_s = config.source.hw or first_hw(source)
             check_size(hw_s, "source")
             source_buffer = build_source_buffer(config, source, hw_s)
-        target_buffer = make_target_buffer(config, hw_buffer,
-                                           int(_feature_dim(net, variables, hw_buffer)))
+        target_buffer = batching.make_target_buffer(config, hw_buffer,
+                                                    int(_feature_dim(net, variables, hw_buffer)))
     exclude = exclude_ids(config)
     new_metrics = lambda: ProtocolMetrics(exclude, config.eval.min_depth, config.eval.max_depth,
                                           panoptic_gt=panoptic_ground_truth(config))
@@ -199,7 +206,8 @@ def _start_run(config: Config, net: CoDEPSNet, variables: dict, method: str,
                 predict_fn=predict_fn, initial=initial, tx=tx, state=state,
                 source_buffer=source_buffer, target_buffer=target_buffer, new_metrics=new_metrics,
                 p1=new_metrics(), ckpt_root=ckpt_root, n_frames=sum(t.frames for t in streams),
-                offsets=np.cumsum([0] + [t.adapt_frames for t in streams]))  # global frame tags
+                offsets=np.cumsum([0] + [t.adapt_frames for t in streams]),  # global frame tags
+                batching=batching)
 
 
 def _restore(run: _Run) -> None:
@@ -293,12 +301,12 @@ def _online_frame(run: _Run, step_fn: Callable | None, stage: StageConfig, i: in
         run.skipped.append(str(e))
         return None
     if run.config.adapt.updates:
-        batch = assemble_batch(sample, run.target_buffer, run.source_buffer, run.config)
+        batch = run.batching.assemble_batch(sample, run.target_buffer, run.source_buffer, run.config)
         run.state, out = step_fn(run.state, batch)
         out = jax.device_get(out)
         if not out["accepted"]:
             log.warning("frame %d: non-finite loss or gradient, update rejected", i)
-        item = target_item(sample, run.streams[0].hw, run.config)  # at the first stage's size
+        item = run.batching.target_item(sample, run.streams[0].hw, run.config)  # first stage's size
         run.target_buffer.maybe_add(item, out["features"], domain=sample.domain
                                     or stage.target.domain or "target")
     else:

@@ -233,9 +233,10 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
           an empty slot while the target buffer is still filling);
         source uint8 [Ns, 3, Hs, Ws, 3]; source_k float [Ns, 4]; source_semantic uint8 [Ns, Hs, Ws];
           source_weights float [Ns, Hs, Ws] (CE pixel weights: 3 small instances, 0 void);
-        mix_ground_truth uint8 [min(2, 1 + Nt), Ht, Wt], only with adapt.mixing.target_labels
-          "ground_truth": the labels of the online frame and of target-replay frame 0, used in
-          place of the EMA pseudo-labels.
+        optionally mix_target_labels uint8 [min(2, 1 + Nt), Ht, Wt]: labels of the online frame
+          and of target-replay frame 0 that the mixes paste in place of the EMA model's
+          pseudo-labels (a hook for diagnostics such as experiments/ground_truth_mixing.py, not
+          part of the method; a batch without the key compiles the method's step).
       adapt, loss: the adaptation and loss options; post: the panoptic post-processing of the
         predictions (center_threshold, nms_kernel, top_k).
     Returns:
@@ -282,8 +283,8 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
     ema = state.ema_params
     n_ema = min(2, 1 + nt)
     ema_logits = net.semantics(ema["semantic_head"], jax.tree.map(lambda f: f[:n_ema], feats_t0))
-    if adapt.mixing.target_labels == "ground_truth":  # diagnostic upper bound: the true labels
-        pseudo = batch["mix_ground_truth"].astype(jnp.int32)
+    if "mix_target_labels" in batch:  # labels given by the batch (a diagnostic's hook)
+        pseudo = batch["mix_target_labels"].astype(jnp.int32)
     else:
         pseudo = pseudo_labels(ema_logits, adapt.mixing.confidence_threshold)  # [n_ema, Ht, Wt]
     preds = predict_panoptic(net, ema, stats0, jax.tree.map(lambda f: f[:1], feats_t0), post,

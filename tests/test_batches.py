@@ -1,7 +1,5 @@
 """The host side of the training batches: fixed-shape batches with zero-weight slots, storage bounds."""
 
-import dataclasses
-
 import numpy as np
 import pytest
 
@@ -93,37 +91,3 @@ def test_max_bytes_bounds_the_target_buffer():
     assert make_target_buffer(config, (32, 96), 8).capacity == 3  # the smaller bound wins
     with pytest.raises(UserError, match="max_bytes"):
         make_target_buffer(from_dict({"replay_buffer": {"max_bytes": 10}}), (32, 96), 8)
-
-
-def test_ground_truth_mixing_carries_the_labels_of_the_frames_the_mixes_paste():
-    """adapt.mixing.target_labels=ground_truth: the batch holds the online frame's labels and those
-    of target-replay slot 0 (the two images the mixes cut from); the buffer keeps labels, fitted to
-    another stage's size by nearest neighbour; an unlabelled frame is a UserError naming it."""
-    rng = np.random.default_rng(3)
-    config = from_dict({"adapt": {"mixing": {"target_labels": "ground_truth"}},
-                        "replay_buffer": {"target_size": 1}})
-    target = make_target_buffer(config, (32, 96), feature_dim=4)
-    assert "semantic" in target.spec
-    labelled = lambda hw=(32, 96), **kw: dataclasses.replace(
-        _sample(rng, hw, **kw), semantic=rng.integers(0, 14, hw).astype(np.uint8), name="f")
-    first = labelled()
-    batch = assemble_batch(first, target, _source(rng), config)  # empty buffer: the online frame twice
-    assert batch["mix_ground_truth"].shape == (2, 32, 96) and batch["mix_ground_truth"].dtype == np.uint8
-    np.testing.assert_array_equal(batch["mix_ground_truth"], np.stack([first.semantic] * 2))
-    target.maybe_add({"frames": first.frames, "intrinsics": np.asarray(first.intrinsics, np.float32),
-                      "semantic": first.semantic}, np.ones(4))
-    second = labelled()
-    batch = assemble_batch(second, target, _source(rng), config)
-    np.testing.assert_array_equal(batch["mix_ground_truth"], np.stack([second.semantic, first.semantic]))
-    bigger = labelled((64, 192), k=(80.0, 80.0, 96.0, 32.0))  # a later stage at twice the size
-    batch = assemble_batch(bigger, target, _source(rng), config)
-    np.testing.assert_array_equal(batch["mix_ground_truth"][1],
-                                  first.semantic.repeat(2, axis=0).repeat(2, axis=1))
-    with pytest.raises(UserError, match="target_labels=ground_truth.*'f'"):
-        assemble_batch(dataclasses.replace(second, semantic=None), target, _source(rng), config)
-    # the default (the method) adds nothing and keeps no labels
-    plain = make_target_buffer(from_dict({}), (32, 96), feature_dim=4)
-    assert "semantic" not in plain.spec
-    assert "mix_ground_truth" not in assemble_batch(second, plain, _source(rng), from_dict({}))
-    with pytest.raises(UserError, match="adapt.mixing.target_labels"):
-        from_dict({"adapt": {"mixing": {"target_labels": "teacher"}}})

@@ -4,7 +4,6 @@ EMA in closed form, the motion gate, the NaN guard, and data-parallel pretrainin
 All adaptation tests share one compiled step (ResNet-18, target 32x96, source 32x64).
 """
 
-import dataclasses
 import functools
 import json
 import os
@@ -149,39 +148,6 @@ def test_motion_gate_drops_a_stopped_camera(setup):
     assert not bool(out["gated"])
     assert int(state.motion_count) == 1
     np.testing.assert_allclose(float(state.motion_window[0]), float(out["motion"]), rtol=1e-6)
-
-
-def test_ground_truth_mixing_uses_the_given_labels_in_place_of_the_pseudo_labels(setup):
-    """mixing.target_labels="ground_truth" (the diagnostic upper bound): given the EMA model's own
-    argmax of the online frame, the step is the pseudo-label step; other labels steer the semantic
-    head and leave the other losses and the depth head alone. Empty target buffer, so both mixes
-    cut from the (un-jittered) online frame."""
-    net, _, step, fresh = setup
-    tx = make_optimizer(1e-3)
-    gt_adapt = dataclasses.replace(ADAPT, mixing=MixingConfig(target_labels="ground_truth"))
-    gt_step = jax.jit(functools.partial(steps.adapt_step, net=net, tx=tx,
-                                        **dict(STATIC, adapt=gt_adapt)))
-    rng = np.random.default_rng(11)
-    batch = make_batch(rng, valid=(0.0, 0.0))
-    state = fresh()
-    feats, _ = net.encode(state.params["encoder"], state.batch_stats["encoder"],
-                          jnp.asarray(batch["online"][1:2], jnp.float32) / 255, train=False)
-    own = np.asarray(steps.pseudo_labels(net.semantics(state.ema_params["semantic_head"], feats)))
-    _, ref = step(fresh(), batch)
-    own2 = np.concatenate([own, own]).astype(np.uint8)
-    new_state, got = gt_step(fresh(), {**batch, "mix_ground_truth": own2})
-    for name in ("loss", "ce_mix", "ce_source", "photometric"):
-        np.testing.assert_allclose(float(got[name]), float(ref[name]), rtol=1e-4, err_msg=name)
-    road = np.zeros((2, HT, WT), np.uint8)  # everything pasted is "road"
-    other_state, other = gt_step(fresh(), {**batch, "mix_ground_truth": road})
-    for name in ("ce_source", "photometric"):
-        np.testing.assert_allclose(float(other[name]), float(ref[name]), rtol=1e-5, err_msg=name)
-    # The labels steer the semantic head (Adam's first step moves a weight by ~lr, so a flipped
-    # gradient sign shows as ~2 lr) and nothing else: the depth head's update is the same.
-    diff = lambda m: max(float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in zip(
-        jax.tree.leaves(other_state.params[m]), jax.tree.leaves(new_state.params[m])))
-    assert diff("semantic_head") > 1e-3 and diff("depth_head") < 1e-6
-    assert int(new_state.step) == 1 and bool(got["accepted"])
 
 
 def test_ema_update_closed_form_per_module():
@@ -441,6 +407,42 @@ def test_adaptation_losses_and_mixes_see_the_images_the_release_uses(monkeypatch
     np.testing.assert_array_equal(references, np.stack([batch["online"][1], batch["target"][0, 1]]))
     np.testing.assert_allclose(targets, np.stack([online[0, 1], replay[0, 1]]), atol=1e-6)
     assert np.abs(targets[1] - _float(batch["target"][0, 1])).max() > 0.05  # jitter did act
+
+
+def test_labels_given_by_the_batch_replace_the_pseudo_labels_in_the_mixes(monkeypatch):
+    """A batch's `mix_target_labels` (the hook of experiments/ground_truth_mixing.py) are what the
+    mixes paste, rows picked as the mixes' target images (online frame, target-replay slot 0);
+    without them, the EMA model's pseudo-labels (the fixed net's logits are all 0 but class 3's)."""
+    recorded = []
+    mixed_images = steps.mixed_images
+
+    def recording(key, **kw):
+        jax.debug.callback(lambda lab: recorded.append(np.asarray(lab)), kw["mix_target_labels"])
+        return mixed_images(key, **kw)
+
+    monkeypatch.setattr(steps, "mixed_images", recording)
+    net, tx = _FixedNet(), make_optimizer(1e-3)
+    state = _fixed_state(tx, ADAPT.trainable.modules())
+    state = state.replace(ema_params={**state.ema_params,
+                                      "semantic_head": {"b": jnp.zeros(14).at[3].set(1.0)}})
+    rng = np.random.default_rng(13)
+    batch = make_batch(rng, valid=(1.0, 0.0))
+    given = rng.integers(0, 14, (2, HT, WT)).astype(np.uint8)
+    step = jax.jit(functools.partial(steps.adapt_step, net=net, tx=tx, **STATIC))
+    _, plain = step(state, batch)
+    _, out = step(state, dict(batch, mix_target_labels=given))
+    jax.effects_barrier()
+    assert len(recorded) == 2
+    np.testing.assert_array_equal(recorded[0], np.full((2, HT, WT), 3))
+    np.testing.assert_array_equal(recorded[1], given)
+    given_row0 = dict(batch, mix_target_labels=given, target_valid=np.zeros(2, np.float32))
+    step(state, given_row0)  # an empty buffer: both mixes cut from the online frame
+    jax.effects_barrier()
+    np.testing.assert_array_equal(recorded[2], given[[0, 0]])
+    # the labels reach the mixing loss only
+    assert abs(float(out["ce_mix"]) - float(plain["ce_mix"])) > 1e-3
+    for name in ("ce_source", "photometric", "smoothness"):
+        np.testing.assert_allclose(float(out[name]), float(plain[name]), rtol=1e-6, err_msg=name)
 
 
 @pytest.mark.parametrize("jittered_targets", [True, False])
