@@ -1,10 +1,12 @@
 """Test-wide settings and fixtures: a persistent XLA compilation cache shared with the CLI
 subprocesses (and between test files: a program compiled once is loaded from it afterwards), and a
-model checkpoint made by init + save, for the tests that need one but no training."""
+model checkpoint made by init + save, for the tests that need one but no training, and the one
+compiled adaptation step of the actual network that the plumbing tests share."""
 
 import os
 import tempfile
 from pathlib import Path
+from types import SimpleNamespace
 
 import jax
 import pytest
@@ -30,3 +32,46 @@ def untrained_checkpoint(tmp_path_factory) -> Path:
     config = load_config(TINY)
     return save_model(tmp_path_factory.mktemp("untrained") / "model", initial_variables(config),
                       architecture_of(build_net(config)))
+
+
+@pytest.fixture(scope="session")
+def adapt_step_tiny() -> SimpleNamespace:
+    """The one real adaptation step of the default test run, shared by every test that needs a
+    step of the actual network (plumbing: compile-once, frozen modules, EMA, gate, NaN guard,
+    pose passes). Compiling an adaptation step costs minutes of CPU on this machine whatever the
+    network's size (the losses, warps, mixes and post-processing dominate), so tests of other
+    options build their own step on a stand-in network or are marked slow.
+
+    The test-only network (TEST_DEPTH encoders), EMA alpha 0.9, post-processing top_k 16; it
+    compiles once for the batch shapes it is called with (tests/test_steps.py's `make_batch`).
+
+    Attributes: net, variables (init with key 0 at 32x64), tx (Adam 1e-3), static (the step's
+    adapt/loss/post configs), step (jitted), fresh() (a new TrainState: key 1, motion window 4),
+    traces (one entry per trace of the step: a second trace is a recompile).
+    """
+    import jax.numpy as jnp
+
+    from codeps_jax import steps
+    from codeps_jax.config import AdaptConfig, EmaConfig, EvalConfig, LossesConfig
+    from codeps_jax.models.codeps import CoDEPSNet
+    from codeps_jax.models.resnet import TEST_DEPTH
+    from codeps_jax.state import create_train_state, make_optimizer
+
+    net = CoDEPSNet(encoder_depth=TEST_DEPTH, pose_encoder_depth=TEST_DEPTH)
+    variables = net.init(jax.random.PRNGKey(0), (32, 64))
+    tx = make_optimizer(1e-3)
+    adapt = AdaptConfig(ema=EmaConfig(alpha=0.9))
+    static = {"adapt": adapt, "loss": LossesConfig(), "post": EvalConfig(top_k=16)}
+    traces = []
+
+    def counted(state, batch):
+        traces.append(1)  # runs once per trace, never when the compiled step is reused
+        return steps.adapt_step(state, batch, net=net, tx=tx, **static)
+
+    def fresh():
+        return create_train_state(jax.tree.map(jnp.copy, variables), tx=tx,
+                                  trainable=adapt.trainable.modules(), key=jax.random.PRNGKey(1),
+                                  motion_window=4)
+
+    return SimpleNamespace(net=net, variables=variables, tx=tx, static=static,
+                           step=jax.jit(counted), fresh=fresh, traces=traces)

@@ -101,30 +101,22 @@ def test_the_rest_of_the_batch_is_the_methods_with_the_same_draws():
 
 
 @pytest.mark.slow
-def test_the_step_pastes_the_given_labels_in_place_of_the_pseudo_labels():
+def test_the_step_pastes_the_given_labels_in_place_of_the_pseudo_labels(adapt_step_tiny):
     """On the real network: given the EMA model's own argmax of the online frame, the step is the
     pseudo-label step; other labels steer the semantic head and leave the other losses and the
-    depth head alone. Empty target buffer, so both mixes cut from the (un-jittered) online frame."""
+    depth head alone. Empty target buffer, so both mixes cut from the (un-jittered) online frame.
+    (Its own jit of the step: the shared one must trace once only.)"""
     import functools
 
     import jax
     import jax.numpy as jnp
 
     from codeps_jax import steps
-    from codeps_jax.models.codeps import CoDEPSNet
-    from codeps_jax.models.resnet import TEST_DEPTH
-    from codeps_jax.state import create_train_state, make_optimizer
-    from test_steps import ADAPT, HS, HT, STATIC, WS, WT, make_batch
+    from test_steps import HT, WT, make_batch
 
-    net = CoDEPSNet(encoder_depth=TEST_DEPTH, pose_encoder_depth=TEST_DEPTH)
-    variables = net.init(jax.random.PRNGKey(0), (HS, WS))
-    tx = make_optimizer(1e-3)
-    step = jax.jit(functools.partial(steps.adapt_step, net=net, tx=tx, **STATIC))
-
-    def fresh():
-        return create_train_state(jax.tree.map(jnp.copy, variables), tx=tx,
-                                  trainable=ADAPT.trainable.modules(), key=jax.random.PRNGKey(1),
-                                  motion_window=4)
+    s = adapt_step_tiny
+    net, fresh = s.net, s.fresh
+    step = jax.jit(functools.partial(steps.adapt_step, net=net, tx=s.tx, **s.static))
 
     batch = make_batch(np.random.default_rng(11), valid=(0.0, 0.0))
     state = fresh()

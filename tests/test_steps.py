@@ -1,7 +1,9 @@
 """The jitted adaptation and pretraining steps: one compile per stream, frozen modules untouched,
 EMA in closed form, the motion gate, the NaN guard, and data-parallel pretraining == one device.
 
-All adaptation tests share one compiled step (ResNet-18, target 32x96, source 32x64).
+The adaptation tests of the actual network share one compiled step (conftest's adapt_step_tiny:
+the test-only network, target 32x96, source 32x64); tests of other options use a stand-in network
+(_FixedNet), and the ones that need another program of the actual network are marked slow.
 """
 
 import functools
@@ -28,13 +30,8 @@ K_S = np.array([70.0, 70.0, 31.5, 15.5], np.float32)
 ALPHA = 0.9
 ADAPT = AdaptConfig(ema=EmaConfig(alpha=ALPHA))
 STATIC = {"adapt": ADAPT, "loss": LossesConfig(), "post": EvalConfig(top_k=16)}  # adapt_step's
+TRACES = []  # [the shared step's trace list] (conftest's adapt_step_tiny)
 NO_JITTER = ColorJitterConfig(brightness=0.0, contrast=0.0, saturation=0.0, hue=0.0)
-TRACES = []
-
-
-def _counted_step(state, batch, **kw):
-    TRACES.append(1)  # runs once per trace, never when the compiled step is reused
-    return steps.adapt_step(state, batch, **kw)
 
 
 def _frames(rng, n, h, w):
@@ -55,18 +52,14 @@ def make_batch(rng, *, valid=(1.0, 0.0)):
 
 
 @pytest.fixture(scope="module")
-def setup():
-    net = CoDEPSNet(encoder_depth=18, pose_encoder_depth=18)
-    variables = net.init(jax.random.PRNGKey(0), (HS, WS))
-    tx = make_optimizer(1e-3)
-    step = jax.jit(functools.partial(_counted_step, net=net, tx=tx, **STATIC))
-
-    def fresh():
-        return create_train_state(jax.tree.map(jnp.copy, variables), tx=tx,
-                                  trainable=ADAPT.trainable.modules(), key=jax.random.PRNGKey(1),
-                                  motion_window=4)
-
-    return net, variables, step, fresh
+def setup(adapt_step_tiny):
+    """(net, variables, step, fresh) of conftest's shared compiled adaptation step."""
+    s = adapt_step_tiny
+    assert s.static == STATIC and s.variables["params"].keys() == set(POSE) | {
+        "encoder", "depth_head", "semantic_head", "instance_head"}
+    TRACES[:] = []
+    TRACES.append(s.traces)
+    return s.net, s.variables, s.step, s.fresh
 
 
 def test_stream_compiles_once_frozen_bitwise_ema_closed_form(setup):
@@ -81,7 +74,7 @@ def test_stream_compiles_once_frozen_bitwise_ema_closed_form(setup):
         state, out = step(state, make_batch(rng, valid=(float(i > 0), float(i > 1))))
         assert bool(out["accepted"])
         students.append(jax.device_get(state.params["semantic_head"]))
-    assert len(TRACES) == 1, "the adaptation step was traced more than once for one stream"
+    assert len(TRACES[0]) == 1, "the adaptation step was traced more than once for one stream"
     # frozen modules (and their BatchNorm statistics) are bitwise unchanged
     for m in frozen0:
         for a, b in zip(jax.tree.leaves(frozen0[m]), jax.tree.leaves(state.params[m])):
@@ -139,7 +132,7 @@ def test_motion_gate_drops_a_stopped_camera(setup):
                           motion_count=jnp.array(4, jnp.int32))
     state, out = step(state, make_batch(rng))
     assert bool(out["gated"]) and bool(out["accepted"])
-    assert len(TRACES) == 1, "changing the window's values must not recompile the step"
+    assert len(TRACES[0]) == 1, "changing the window's values must not recompile the step"
     np.testing.assert_array_equal(np.asarray(state.motion_window), np.full((4,), 100.0))
     assert int(state.motion_count) == 4
     # A window that is not full yet never gates; the magnitude is added.
@@ -289,7 +282,7 @@ def test_pose_network_runs_each_group_in_its_own_pass(setup):
     assert abs(pooled - alone) > 1e-2 * alone
     _, other = step(fresh(), dict(batch, target=255 - batch["target"]))
     np.testing.assert_allclose(float(other["motion"]), float(out["motion"]), rtol=1e-6)
-    assert len(TRACES) == 1
+    assert len(TRACES[0]) == 1
 
     kernel = state.params["pose_encoder"]["conv1"]["kernel"]
 
@@ -339,11 +332,32 @@ class _FixedNet:
         return (to_next.at[:, :3, 3].set(-t), to_next), batch_stats
 
 
-def _fixed_state(tx, trainable):
+class _BatchStatNet(_FixedNet):
+    """_FixedNet whose training-mode encoder subtracts its batch's mean image (and keeps it as its
+    batch statistic, as BatchNorm), and whose disparity depends on the features."""
+
+    STATS = ("encoder", "pose_encoder", "depth_head", "pose_head", "semantic_head",
+             "instance_head")
+
+    def encode(self, params, batch_stats, images, *, train):
+        if not train:
+            return (images * params["w"],), batch_stats
+        mean = jnp.mean(images, axis=(0, 1, 2))
+        return ((images - mean) * params["w"],), {"mean": mean}
+
+    def depth(self, params, features):
+        disp, _ = super().depth(params, features)
+        disp = disp + 0.05 * jnp.tanh(jnp.mean(features[0], -1, keepdims=True))
+        return disp, 1.0 / (0.01 + 9.99 * disp)
+
+
+def _fixed_state(tx, trainable, batch_stat=False):
     params = {"encoder": {"w": jnp.ones(())}, "pose_encoder": {"w": jnp.zeros(())},
               "depth_head": {"b": jnp.zeros(())}, "pose_head": {"t": jnp.array([0.02, 0.0, 0.05])},
               "semantic_head": {"b": jnp.zeros(14)}, "instance_head": {"b": jnp.zeros(())}}
     stats = {m: {} for m in ("encoder", "pose_encoder", "pose_head", "instance_head")}
+    if batch_stat:  # _BatchStatNet's
+        stats["encoder"] = {"mean": jnp.zeros(3)}
     return create_train_state({"params": params, "batch_stats": stats}, tx=tx,
                               trainable=trainable, key=jax.random.PRNGKey(1), motion_window=4)
 
@@ -409,42 +423,6 @@ def test_adaptation_losses_and_mixes_see_the_images_the_release_uses(monkeypatch
     assert np.abs(targets[1] - _float(batch["target"][0, 1])).max() > 0.05  # jitter did act
 
 
-def test_labels_given_by_the_batch_replace_the_pseudo_labels_in_the_mixes(monkeypatch):
-    """A batch's `mix_target_labels` (the hook of experiments/ground_truth_mixing.py) are what the
-    mixes paste, rows picked as the mixes' target images (online frame, target-replay slot 0);
-    without them, the EMA model's pseudo-labels (the fixed net's logits are all 0 but class 3's)."""
-    recorded = []
-    mixed_images = steps.mixed_images
-
-    def recording(key, **kw):
-        jax.debug.callback(lambda lab: recorded.append(np.asarray(lab)), kw["mix_target_labels"])
-        return mixed_images(key, **kw)
-
-    monkeypatch.setattr(steps, "mixed_images", recording)
-    net, tx = _FixedNet(), make_optimizer(1e-3)
-    state = _fixed_state(tx, ADAPT.trainable.modules())
-    state = state.replace(ema_params={**state.ema_params,
-                                      "semantic_head": {"b": jnp.zeros(14).at[3].set(1.0)}})
-    rng = np.random.default_rng(13)
-    batch = make_batch(rng, valid=(1.0, 0.0))
-    given = rng.integers(0, 14, (2, HT, WT)).astype(np.uint8)
-    step = jax.jit(functools.partial(steps.adapt_step, net=net, tx=tx, **STATIC))
-    _, plain = step(state, batch)
-    _, out = step(state, dict(batch, mix_target_labels=given))
-    jax.effects_barrier()
-    assert len(recorded) == 2
-    np.testing.assert_array_equal(recorded[0], np.full((2, HT, WT), 3))
-    np.testing.assert_array_equal(recorded[1], given)
-    given_row0 = dict(batch, mix_target_labels=given, target_valid=np.zeros(2, np.float32))
-    step(state, given_row0)  # an empty buffer: both mixes cut from the online frame
-    jax.effects_barrier()
-    np.testing.assert_array_equal(recorded[2], given[[0, 0]])
-    # the labels reach the mixing loss only
-    assert abs(float(out["ce_mix"]) - float(plain["ce_mix"])) > 1e-3
-    for name in ("ce_source", "photometric", "smoothness"):
-        np.testing.assert_allclose(float(out[name]), float(plain[name]), rtol=1e-6, err_msg=name)
-
-
 @pytest.mark.parametrize("jittered_targets", [True, False])
 def test_pretraining_losses_compare_the_jittered_frames(jittered_targets):
     """The release trains depth on the jittered triplet the networks see; jittered_targets=false
@@ -504,7 +482,12 @@ _PARALLEL = textwrap.dedent("""
     from codeps_jax.models.codeps import CoDEPSNet
     from codeps_jax.state import create_train_state, make_optimizer
     assert jax.device_count() == 2, jax.devices()
-    net = CoDEPSNet(encoder_depth=18, pose_encoder_depth=18)
+    fixed = sys.argv[1] == "fixed"
+    if fixed:  # the tests' stand-in network, with a batch statistic (tests/ is on sys.path)
+        from test_steps import _BatchStatNet, _fixed_state
+        net = _BatchStatNet()
+    else:
+        net = CoDEPSNet(encoder_depth=18, pose_encoder_depth=18)
     h, w = 32, 64
     rng = np.random.default_rng(0)
     b = 2
@@ -519,12 +502,15 @@ _PARALLEL = textwrap.dedent("""
     pretrain = PretrainConfig(flip=True)
     results = []
     for devices in (jax.devices()[:1], jax.devices()):
-        variables = net.init(jax.random.PRNGKey(0), (h, w))
         # plain SGD: Adam's first step is ~lr * sign(g), which turns reduction-order noise in
         # near-zero gradients into lr-sized differences and would hide real disagreement
         tx = optax.sgd(1e-3)
-        state = create_train_state(variables, tx=tx, trainable=tuple(variables["params"]),
-                                   key=jax.random.PRNGKey(3))
+        if fixed:
+            state = _fixed_state(tx, _BatchStatNet.STATS, batch_stat=True)
+        else:
+            variables = net.init(jax.random.PRNGKey(0), (h, w))
+            state = create_train_state(variables, tx=tx, trainable=tuple(variables["params"]),
+                                       key=jax.random.PRNGKey(3))
         p0 = jax.device_get(state.params)
         step = steps.make_pretrain_step(net, tx, pretrain, LossesConfig(), devices=devices)
         state = step.place_state(state)
@@ -538,13 +524,29 @@ _PARALLEL = textwrap.dedent("""
 """)
 
 
-def test_pretraining_two_host_devices_equals_one():
+def _two_devices(network: str) -> dict:
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               JAX_PLATFORMS="cpu")
-    proc = subprocess.run([sys.executable, "-c", _PARALLEL], env=env, capture_output=True,
+               JAX_PLATFORMS="cpu",
+               PYTHONPATH=os.pathsep.join([os.path.dirname(__file__), os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.run([sys.executable, "-c", _PARALLEL, network], env=env, capture_output=True,
                           text=True, timeout=1200)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def test_pretraining_two_host_devices_equals_one_on_the_fixed_net():
+    """The sharding of the step (batch split, state replicated, gradients and batch statistics
+    over the global batch) on a stand-in network whose features are normalised by their batch's
+    mean, as BatchNorm does: per-device statistics or a missing all-reduce change the update."""
+    result = _two_devices("fixed")
+    assert np.isfinite(result["loss_1"])
+    np.testing.assert_allclose(result["loss_1"], result["loss_2"], rtol=1e-6)
+    assert result["relative_update_diff"] <= 1e-5
+
+
+@pytest.mark.slow
+def test_pretraining_two_host_devices_equals_one():
+    result = _two_devices("resnet")
     assert np.isfinite(result["loss_1"])
     np.testing.assert_allclose(result["loss_1"], result["loss_2"], rtol=1e-5)
     # The update agrees up to reduction-order rounding, which BatchNorm's training-mode gradient
@@ -553,6 +555,7 @@ def test_pretraining_two_host_devices_equals_one():
     assert result["relative_update_diff"] <= 2e-2
 
 
+@pytest.mark.slow
 def test_supervised_depth_term_follows_the_flip_and_is_learned():
     """Left half near (2 m) and dark, right half far (50 m) and bright, in every sample.
 
