@@ -423,7 +423,7 @@ def test_adaptation_losses_and_mixes_see_the_images_the_release_uses(monkeypatch
     assert np.abs(targets[1] - _float(batch["target"][0, 1])).max() > 0.05  # jitter did act
 
 
-@pytest.mark.parametrize("jittered_targets", [True, False])
+@pytest.mark.parametrize("jittered_targets", [True, pytest.param(False, marks=pytest.mark.slow)])
 def test_pretraining_losses_compare_the_jittered_frames(jittered_targets):
     """The release trains depth on the jittered triplet the networks see; jittered_targets=false
     compares the plain frames (Monodepth2's convention)."""
