@@ -40,8 +40,9 @@ def initial_variables(config: Config) -> dict:
     return build_net(config).init(_keys(config)[0])
 
 
-def training_example(sample, config: Config) -> dict[str, np.ndarray]:
-    """One labelled sample -> the arrays `pretrain_step` reads (panoptic targets included)."""
+def training_example(sample, config: Config, *, warm_start: bool = False) -> dict[str, np.ndarray]:
+    """One labelled sample -> the arrays `pretrain_step` reads (panoptic targets included); with
+    `warm_start` also those the warm start's supervised terms with a weight > 0 read."""
     if sample.semantic is None:
         raise UserError(f"pretraining needs labelled source frames; {sample.name!r} has none")
     t = panoptic_targets(sample, config)
@@ -49,17 +50,25 @@ def training_example(sample, config: Config) -> dict[str, np.ndarray]:
                "semantic": sample.semantic, "semantic_weights": t["semantic_weights"],
                "center": t["center"], "center_weights": t["center_weights"],
                "offset": t["offset"], "offset_weights": t["offset_weights"]}
-    if config.pretrain.loss_weights.depth_supervised > 0:
+    if warm_start and config.pretrain.loss_weights.depth_supervised > 0:
         if sample.depth is None:
             raise UserError(f"pretrain.loss_weights.depth_supervised > 0 needs source frames with "
                             f"true depth; {sample.name!r} has none")
         example["depth"] = np.asarray(sample.depth, np.float32)
-    if config.pretrain.loss_weights.pose_supervised > 0:
+    if warm_start and config.pretrain.loss_weights.pose_supervised > 0:
         if sample.motion is None:
             raise UserError(f"pretrain.loss_weights.pose_supervised > 0 needs source frames with "
                             f"known camera motion; {sample.name!r} has none")
         example["motion"] = np.asarray(sample.motion, np.float32)
     return example
+
+
+def warm_start_steps(config: Config) -> int:
+    """How many of the `pretrain.steps` are the warm start's (0 without supervised terms)."""
+    p = config.pretrain
+    if p.loss_weights.depth_supervised <= 0 and p.loss_weights.pose_supervised <= 0:
+        return 0
+    return p.steps if p.supervised_steps is None else min(p.supervised_steps, p.steps)
 
 
 def stack(examples: list[dict]) -> dict[str, np.ndarray]:
@@ -71,10 +80,11 @@ def pretrain(config: Config, out_dir: Path, *, dataset: Any = None, variables: d
     """Pretrains all modules on the source set and writes a model checkpoint into `out_dir`.
 
     `variables` (e.g. a loaded checkpoint: a pretraining to continue, converted weights) replace
-    the random initialisation; they must fit the config's architecture. The optimizer starts
-    afresh either way. With `pretrain.loss_weights.depth_supervised` / `pose_supervised` > 0 the
-    first `pretrain.supervised_steps` steps add those terms (the warm start, not in the paper);
-    the optimizer starts afresh again when they stop.
+    the random initialisation; they must fit the config's architecture. With
+    `pretrain.loss_weights.depth_supervised` / `pose_supervised` > 0 the first
+    `pretrain.supervised_steps` steps are the warm start (`steps.warm_start_step`, not in the
+    paper), the rest the paper's pretraining (`steps.pretrain_step`); each phase starts from a
+    fresh optimizer state.
 
     Returns (net, variables). `out_dir` then holds `model/` + `architecture.json` (loadable by
     adapt / evaluate / predict), `config.yaml` and `pretrain_log.json` (loss per logged step).
@@ -92,41 +102,41 @@ def pretrain(config: Config, out_dir: Path, *, dataset: Any = None, variables: d
         check_variables(net, variables, where="initial variables")
     tx = make_optimizer(config.pretrain.lr)
     state = create_train_state(variables, tx=tx, trainable=tuple(variables["params"]), key=k_state)
-    step = steps.make_pretrain_step(net, tx, config.pretrain, config.losses)
-    state = step.place_state(state)
     rng = np.random.default_rng(config.seed)
     bs = config.pretrain.batch_size
-    w = config.pretrain.loss_weights
-    supervised = w.depth_supervised > 0 or w.pose_supervised > 0
-    supervised_steps = config.pretrain.supervised_steps
-    if supervised_steps is None:
-        supervised_steps = config.pretrain.steps
+    n_warm = warm_start_steps(config)
+    # (name, first step, end, is the warm start): each phase its own step and a fresh optimizer
+    phases = [p for p in (("warm start", 0, n_warm, True),
+                          ("pretrain", n_warm, config.pretrain.steps, False)) if p[2] > p[1]]
     history = []
     t0 = time.perf_counter()
-    bar = tqdm(range(config.pretrain.steps), desc="pretrain", dynamic_ncols=True,
+    bar = tqdm(total=config.pretrain.steps, desc="pretrain", dynamic_ncols=True,
                disable=not show_progress)
     order = np.zeros(0, np.int64)
-    for it in bar:
-        examples = []
-        while len(examples) < bs:
-            if len(order) == 0:  # epochs of a fresh permutation
-                order = rng.permutation(len(dataset))
-            i, order = int(order[0]), order[1:]
-            try:
-                examples.append(training_example(resize_sample(dataset[i], hw), config))
-            except BadFrameError as e:
-                log.warning("pretrain: skipping %s", e)
-        batch = stack(examples)
-        if supervised:
-            batch["supervised"] = np.full((bs,), float(it < supervised_steps), np.float32)
-            if it == supervised_steps:  # the paper's pretraining from here, a fresh optimizer
-                state = step.place_state(state.replace(opt_state=tx.init(state.params)))
-        state, terms = step(state, step.shard_batch(batch))
-        if it % config.pretrain.log_every == 0 or it == config.pretrain.steps - 1:
-            terms = {k: float(v) for k, v in jax.device_get(terms).items()}
-            history.append({"step": it, **terms})
-            bar.set_postfix(loss=f"{terms['loss']:.3f}", ce=f"{terms['ce']:.3f}",
-                            pe=f"{terms['photometric']:.3f}")
+    for name, start, end, warm_start in phases:
+        step = steps.make_pretrain_step(net, tx, config.pretrain, config.losses,
+                                        warm_start=warm_start)
+        state = step.place_state(state.replace(opt_state=tx.init(state.params)))
+        bar.set_description(name)
+        for it in range(start, end):
+            examples = []
+            while len(examples) < bs:
+                if len(order) == 0:  # epochs of a fresh permutation
+                    order = rng.permutation(len(dataset))
+                i, order = int(order[0]), order[1:]
+                try:
+                    examples.append(training_example(resize_sample(dataset[i], hw), config,
+                                                     warm_start=warm_start))
+                except BadFrameError as e:
+                    log.warning("pretrain: skipping %s", e)
+            state, terms = step(state, step.shard_batch(stack(examples)))
+            if it % config.pretrain.log_every == 0 or it == config.pretrain.steps - 1:
+                terms = {k: float(v) for k, v in jax.device_get(terms).items()}
+                history.append({"step": it, **terms})
+                bar.set_postfix(loss=f"{terms['loss']:.3f}", ce=f"{terms['ce']:.3f}",
+                                pe=f"{terms['photometric']:.3f}")
+            bar.update()
+    bar.close()
     elapsed = time.perf_counter() - t0
     variables = jax.device_get({"params": state.params, "batch_stats": state.batch_stats})
     save_model(out_dir, variables, architecture_of(net))

@@ -415,88 +415,78 @@ def make_adapt_step(net: CoDEPSNet, tx: optax.GradientTransformation, adapt: Ada
 
 
 # --------------------------------------------------------------------------------- pretraining
+#
+# The pretraining runs in up to two phases, each its own step function and its own optimizer
+# state: the warm start (`warm_start_step`, not in the paper: the paper's terms plus L1 terms
+# against the source's true depth and camera motion) and the paper's pretraining
+# (`pretrain_step`). Both share the augmentation, the paper's loss and the guarded update below.
 
 
-def pretrain_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPSNet,
-                  tx: optax.GradientTransformation, pretrain: PretrainConfig,
-                  loss: LossesConfig):
-    """One supervised panoptic + self-supervised depth update on source triplets.
+def _augment_source(k_flip: jax.Array, k_jit: jax.Array, batch: Mapping[str, jax.Array],
+                    pretrain: PretrainConfig, photometric: PhotometricConfig
+                    ) -> dict[str, jax.Array]:
+    """Flip (per sample, probability 1/2, annotations and camera with it) + colour jitter.
 
-    Args:
-      batch: dict with frames uint8 [B, 3, H, W, 3]; k float [B, 4]; semantic uint8 [B, H, W];
-        semantic_weights, center_weights, offset_weights float [B, H, W]; center float
-        [B, H, W, 1]; offset float [B, H, W, 2] (y, x); with `loss_weights.depth_supervised` > 0
-        also depth float [B, H, W] (metres, 0 where unknown), with `loss_weights.pose_supervised`
-        > 0 motion float [B, 2, 4, 4] (the true transforms from camera t to t-1 and t+1); with
-        either > 0 supervised float [B] in {0, 1}, the batch's switch for both terms (one compile
-        for the steps with and without them).
-      pretrain, loss: the pretraining and loss options.
-    Returns:
-      (new state, loss terms); every module is trained, BatchNorm in training mode.
+    Returns the batch's arrays (frames as floats, semantic as int32; "depth" / "motion" only when
+    the batch has them, mirrored with the image) plus "inputs" (the jittered triplets the networks
+    see) and "loss_frames" (what the photometric loss compares: the jittered or the plain frames).
+    """
+    a = dict(batch, frames=to_float(batch["frames"]), semantic=batch["semantic"].astype(jnp.int32))
+    b = a["frames"].shape[0]
+    if pretrain.flip:
+        label_keys = tuple(n for n in ("semantic", "semantic_weights", "center_weights",
+                                       "offset_weights", "depth") if n in a)
+        flip = jax.random.bernoulli(k_flip, 0.5, (b,))
+        f = image_ops.flip_horizontal(a["frames"], maps=(a["center"],),
+                                      labels=tuple(a[n] for n in label_keys),
+                                      offsets=a["offset"], intrinsics=intrinsics(a["k"]))
+        pick = lambda fa, x: jnp.where(flip.reshape((b,) + (1,) * (x.ndim - 1)), fa, x)
+        flipped = {"frames": f.images, "center": f.maps[0], "offset": f.offsets,
+                   **dict(zip(label_keys, f.labels))}
+        if "motion" in a:
+            flipped["motion"] = geometry.mirror_motion(a["motion"])
+        a.update({n: pick(v, a[n]) for n, v in flipped.items()})
+        a["k"] = a["k"].at[:, 2].set(jnp.where(flip, f.intrinsics.cx, a["k"][:, 2]))
+    a["inputs"] = jitter_triplets(k_jit, a["frames"], pretrain.color_jitter)
+    # the losses compare the jittered network inputs (the release) or the un-jittered frames
+    a["loss_frames"] = a["inputs"] if photometric.jittered_targets else a["frames"]
+    return a
+
+
+def _paper_loss(net: CoDEPSNet, params, batch_stats, a: Mapping[str, jax.Array],
+                k_noise: jax.Array, pretrain: PretrainConfig, loss: LossesConfig):
+    """The paper's pretraining loss on an augmented batch (`_augment_source`).
+
+    Returns (total, terms, new batch stats, depth [B, H, W, 1], poses [B, 2, 4, 4]).
     """
     lw = pretrain.loss_weights
-    key = jax.random.fold_in(state.key, state.step)
-    k_flip, k_jit, k_noise = jax.random.split(key, 3)
-    frames = to_float(batch["frames"])
-    b, _, h, w, _ = frames.shape
-    k = batch["k"]
-    sem = batch["semantic"].astype(jnp.int32)
-    sem_w, center, center_w = batch["semantic_weights"], batch["center"], batch["center_weights"]
-    offset, offset_w = batch["offset"], batch["offset_weights"]
-    depth_supervised = lw.depth_supervised > 0
-    gt_depth = batch["depth"] if depth_supervised else jnp.zeros_like(sem_w)
-    pose_supervised = lw.pose_supervised > 0
-    motion = batch["motion"] if pose_supervised else None
-    if pretrain.flip:  # each sample mirrored with probability 1/2, annotations and camera with it
-        flip = jax.random.bernoulli(k_flip, 0.5, (b,))
-        f = image_ops.flip_horizontal(frames, maps=(center,),
-                                      labels=(sem, sem_w, center_w, offset_w, gt_depth),
-                                      offsets=offset, intrinsics=intrinsics(k))
-        pick = lambda fa, a: jnp.where(flip.reshape((b,) + (1,) * (a.ndim - 1)), fa, a)
-        frames = pick(f.images, frames)
-        (center,) = (pick(f.maps[0], center),)
-        sem, sem_w, center_w, offset_w, gt_depth = (
-            pick(x, y) for x, y in zip(f.labels, (sem, sem_w, center_w, offset_w, gt_depth)))
-        offset = pick(f.offsets, offset)
-        if pose_supervised:
-            motion = pick(geometry.mirror_motion(motion), motion)
-        k = k.at[:, 2].set(jnp.where(flip, f.intrinsics.cx, k[:, 2]))
-    inputs = jitter_triplets(k_jit, frames, pretrain.color_jitter)
-    # the losses compare the jittered network inputs (the release) or the un-jittered frames
-    loss_frames = inputs if loss.photometric.jittered_targets else frames
+    stats = dict(batch_stats)
+    feats, stats["encoder"] = encode_frames(net, params, stats, a["inputs"][:, 1], True)
+    disp, depth = net.depth(params["depth_head"], feats)
+    poses, st = pair_poses(net, params, stats, a["inputs"], True)
+    stats.update(st)
+    pe, sm = photometric_and_smoothness(a["loss_frames"], depth, disp, a["k"], poses, k_noise,
+                                        loss.photometric)
+    logits = net.semantics(params["semantic_head"], feats)
+    ce = losses.bootstrapped_cross_entropy(logits, a["semantic"], a["semantic_weights"],
+                                           top_k_fraction=loss.semantic_loss.top_k,
+                                           on_probabilities=loss.semantic_loss.on_probabilities)
+    inst, stats["instance_head"] = net.instances(params["instance_head"], stats["instance_head"],
+                                                 feats, train=True)
+    weighted = loss.instance_loss.weighted
+    lc = losses.center_loss(inst["center"], a["center"], a["center_weights"], weighted=weighted)
+    lo = losses.offset_loss(inst["offset"], a["offset"], a["offset_weights"], weighted=weighted)
+    pe, sm = jnp.mean(pe), jnp.mean(sm)
+    total = (lw.depth_recon * pe + lw.depth_smooth * sm + lw.semantic * ce
+             + lw.center * lc + lw.offset * lo)
+    terms = {"loss": total, "photometric": pe, "smoothness": sm, "ce": ce, "center": lc,
+             "offset": lo}
+    return total, terms, stats, depth, poses
 
-    def loss_fn(params):
-        stats = dict(state.batch_stats)
-        feats, stats["encoder"] = encode_frames(net, params, stats, inputs[:, 1], True)
-        disp, depth = net.depth(params["depth_head"], feats)
-        poses, st = pair_poses(net, params, stats, inputs, True)
-        stats.update(st)
-        pe, sm = photometric_and_smoothness(loss_frames, depth, disp, k, poses, k_noise,
-                                            loss.photometric)
-        logits = net.semantics(params["semantic_head"], feats)
-        ce = losses.bootstrapped_cross_entropy(logits, sem, sem_w,
-                                               top_k_fraction=loss.semantic_loss.top_k,
-                                               on_probabilities=loss.semantic_loss.on_probabilities)
-        inst, stats["instance_head"] = net.instances(params["instance_head"],
-                                                     stats["instance_head"], feats, train=True)
-        weighted = loss.instance_loss.weighted
-        lc = losses.center_loss(inst["center"], center, center_w, weighted=weighted)
-        lo = losses.offset_loss(inst["offset"], offset, offset_w, weighted=weighted)
-        pe, sm = jnp.mean(pe), jnp.mean(sm)
-        total = (lw.depth_recon * pe + lw.depth_smooth * sm + lw.semantic * ce
-                 + lw.center * lc + lw.offset * lo)
-        terms = {"loss": total, "photometric": pe, "smoothness": sm, "ce": ce, "center": lc,
-                 "offset": lo}
-        if depth_supervised:
-            sd = losses.supervised_depth_loss(depth, gt_depth)
-            total = total + lw.depth_supervised * jnp.mean(batch["supervised"]) * sd
-            terms.update(loss=total, depth_supervised=sd)
-        if pose_supervised:
-            sp = losses.supervised_pose_loss(poses, motion)
-            total = total + lw.pose_supervised * jnp.mean(batch["supervised"]) * sp
-            terms.update(loss=total, pose_supervised=sp)
-        return total, (terms, stats)
 
+def _source_update(state: TrainState, tx: optax.GradientTransformation, loss_fn):
+    """One guarded update of every module: `loss_fn(params) -> (total, (terms, batch stats))`;
+    a non-finite loss or gradient leaves the state as it was (counted in `rejected`)."""
     grads, (terms, new_stats) = jax.grad(loss_fn, has_aux=True)(state.params)
     accepted = all_finite(terms["loss"], grads)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
@@ -509,14 +499,77 @@ def pretrain_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoD
         opt_state=select_tree(accepted, opt_state, state.opt_state),
         rejected=state.rejected + (~accepted).astype(jnp.int32),
     )
-    terms = dict(terms, accepted=accepted)
-    return new_state, terms
+    return new_state, dict(terms, accepted=accepted)
+
+
+def _step_keys(state: TrainState) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(flip, jitter, photometric noise) keys of this step, from the state's key and step."""
+    return tuple(jax.random.split(jax.random.fold_in(state.key, state.step), 3))
+
+
+def pretrain_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPSNet,
+                  tx: optax.GradientTransformation, pretrain: PretrainConfig,
+                  loss: LossesConfig):
+    """One update of the paper's pretraining: supervised panoptic + self-supervised depth.
+
+    Args:
+      batch: dict with frames uint8 [B, 3, H, W, 3]; k float [B, 4]; semantic uint8 [B, H, W];
+        semantic_weights, center_weights, offset_weights float [B, H, W]; center float
+        [B, H, W, 1]; offset float [B, H, W, 2] (y, x).
+      pretrain, loss: the pretraining and loss options.
+    Returns:
+      (new state, loss terms); every module is trained, BatchNorm in training mode.
+    """
+    k_flip, k_jit, k_noise = _step_keys(state)
+    a = _augment_source(k_flip, k_jit, batch, pretrain, loss.photometric)
+
+    def loss_fn(params):
+        total, terms, stats, _, _ = _paper_loss(net, params, state.batch_stats, a, k_noise,
+                                                pretrain, loss)
+        return total, (terms, stats)
+
+    return _source_update(state, tx, loss_fn)
+
+
+def warm_start_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPSNet,
+                    tx: optax.GradientTransformation, pretrain: PretrainConfig,
+                    loss: LossesConfig):
+    """One update of the warm start (not in the paper): the paper's pretraining loss plus
+    `loss_weights.depth_supervised` x L1 of log depth against the true depth and
+    `loss_weights.pose_supervised` x L1 of the relative poses against the true camera motion.
+
+    Args:
+      batch: `pretrain_step`'s batch, with `loss_weights.depth_supervised` > 0 also depth float
+        [B, H, W] (metres, 0 where unknown), with `loss_weights.pose_supervised` > 0 motion float
+        [B, 2, 4, 4] (the true transforms from camera t to t-1 and t+1).
+    Returns:
+      (new state, loss terms, with depth_supervised / pose_supervised).
+    """
+    lw = pretrain.loss_weights
+    k_flip, k_jit, k_noise = _step_keys(state)
+    a = _augment_source(k_flip, k_jit, batch, pretrain, loss.photometric)
+
+    def loss_fn(params):
+        total, terms, stats, depth, poses = _paper_loss(net, params, state.batch_stats, a,
+                                                        k_noise, pretrain, loss)
+        if lw.depth_supervised > 0:
+            sd = losses.supervised_depth_loss(depth, a["depth"])
+            total = total + lw.depth_supervised * sd
+            terms.update(loss=total, depth_supervised=sd)
+        if lw.pose_supervised > 0:
+            sp = losses.supervised_pose_loss(poses, a["motion"])
+            total = total + lw.pose_supervised * sp
+            terms.update(loss=total, pose_supervised=sp)
+        return total, (terms, stats)
+
+    return _source_update(state, tx, loss_fn)
 
 
 def make_pretrain_step(net: CoDEPSNet, tx: optax.GradientTransformation,
                        pretrain: PretrainConfig, loss: LossesConfig,
-                       devices: list | None = None):
-    """The pretraining step, data-parallel over `devices` (default: all).
+                       devices: list | None = None, *, warm_start: bool = False):
+    """The pretraining step (`warm_start`: the warm start's), data-parallel over `devices`
+    (default: all).
 
     The batch is sharded along its first axis over a 1-D mesh ("data"), the state replicated;
     XLA's SPMD partitioner inserts the gradient all-reduce (and synchronises BatchNorm statistics,
@@ -527,7 +580,8 @@ def make_pretrain_step(net: CoDEPSNet, tx: optax.GradientTransformation,
     mesh = Mesh(np.array(devices), ("data",))
     replicated = NamedSharding(mesh, PartitionSpec())
     data = NamedSharding(mesh, PartitionSpec("data"))
-    step = jax.jit(functools.partial(pretrain_step, net=net, tx=tx, pretrain=pretrain, loss=loss),
+    fn = warm_start_step if warm_start else pretrain_step
+    step = jax.jit(functools.partial(fn, net=net, tx=tx, pretrain=pretrain, loss=loss),
                    in_shardings=(replicated, data), out_shardings=(replicated, replicated),
                    donate_argnums=(0,))
 

@@ -77,9 +77,12 @@ def test_pretraining_warm_start_weighs_the_supervised_terms_in_its_first_steps_o
     for h in history:
         paper = (10 * h["photometric"] + 0.001 * h["smoothness"] + h["ce"] + 20 * h["center"]
                  + 0.1 * h["offset"])
-        supervised = h["depth_supervised"] + 0.5 * h["pose_supervised"]
-        assert h["depth_supervised"] > 0 and h["pose_supervised"] > 0
-        expected = paper + (supervised if h["step"] < 2 else 0.0)
+        if h["step"] < 2:  # the warm start
+            assert h["depth_supervised"] > 0 and h["pose_supervised"] > 0
+            expected = paper + h["depth_supervised"] + 0.5 * h["pose_supervised"]
+        else:  # the paper's pretraining: its own step, which has no supervised terms
+            assert "depth_supervised" not in h and "pose_supervised" not in h
+            expected = paper
         assert math.isclose(h["loss"], expected, rel_tol=1e-4), (h, expected)
 
 

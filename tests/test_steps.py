@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from codeps_jax import steps
+from codeps_jax import losses, steps
 from codeps_jax.config import (AdaptConfig, ColorJitterConfig, EmaConfig, EvalConfig, LossesConfig,
                                MixingConfig, PhotometricConfig, PretrainConfig, PretrainWeights)
 from codeps_jax.models.codeps import CoDEPSNet
@@ -570,14 +570,15 @@ def test_supervised_depth_term_follows_the_flip_and_is_learned():
     batch = {"frames": frames, "k": np.tile(K_S, (b, 1)), "semantic": np.zeros((b, h, w), np.uint8),
              "semantic_weights": zeros, "center": zeros[..., None], "center_weights": zeros,
              "offset": np.zeros((b, h, w, 2), np.float32), "offset_weights": zeros,
-             "depth": depth, "supervised": np.ones((b,), np.float32)}
+             "depth": depth}
     weights = PretrainWeights(depth_recon=0.0, depth_smooth=0.0, semantic=0.0, center=0.0,
                               offset=0.0, depth_supervised=1.0)
     pretrain = PretrainConfig(loss_weights=weights, flip=True, color_jitter=NO_JITTER)
     tx = make_optimizer(1e-3)
     state = create_train_state(variables, tx=tx, trainable=tuple(variables["params"]),
                                key=jax.random.PRNGKey(3))
-    step = steps.make_pretrain_step(net, tx, pretrain, LossesConfig(), devices=jax.devices()[:1])
+    step = steps.make_pretrain_step(net, tx, pretrain, LossesConfig(), devices=jax.devices()[:1],
+                                    warm_start=True)
     state = step.place_state(state)
     history = []
     for _ in range(30):
@@ -586,9 +587,45 @@ def test_supervised_depth_term_follows_the_flip_and_is_learned():
     assert np.isfinite(history).all()
     assert history[0] > 1.0  # the random init is far from both depths
     assert min(history[-5:]) < 0.6, history
-    # switched off by the batch (the same compiled step): the term is measured, not weighed
-    state, terms = step(state, step.shard_batch(dict(batch, supervised=np.zeros((b,), np.float32))))
-    assert float(terms["loss"]) == 0.0 and float(terms["depth_supervised"]) > 0.0
+
+
+def test_warm_start_step_is_the_papers_step_plus_the_supervised_terms():
+    """Same state, batch and keys: the warm start's common terms are the paper's step's, its loss
+    adds the weighted L1 of log depth and of the poses, computed here by the loss functions on the
+    fixed net's depth and motion; the paper's step reads no true depth or motion."""
+    net, tx = _FixedNet(), make_optimizer(1e-3)
+    b = 2
+    rng = np.random.default_rng(11)
+    zeros = np.zeros((b, HS, WS), np.float32)
+    batch = {"frames": _frames(rng, b, HS, WS), "k": np.tile(K_S, (b, 1)),
+             "semantic": rng.integers(0, 14, (b, HS, WS)).astype(np.uint8),
+             "semantic_weights": np.ones((b, HS, WS), np.float32),
+             "center": rng.random((b, HS, WS, 1)).astype(np.float32), "center_weights": zeros + 1,
+             "offset": rng.normal(size=(b, HS, WS, 2)).astype(np.float32), "offset_weights": zeros + 1}
+    truth = {"depth": rng.uniform(1.0, 30.0, (b, HS, WS)).astype(np.float32),
+             "motion": np.broadcast_to(np.eye(4, dtype=np.float32), (b, 2, 4, 4)).copy()}
+    truth["motion"][:, :, :3, 3] = rng.normal(scale=0.1, size=(b, 2, 3))
+    pretrain = PretrainConfig(flip=False, loss_weights=PretrainWeights(depth_supervised=0.7,
+                                                                       pose_supervised=0.3))
+    state = _fixed_state(tx, ("encoder", "pose_encoder", "depth_head", "pose_head",
+                              "semantic_head", "instance_head"))
+    bind = lambda fn: jax.jit(functools.partial(fn, net=net, tx=tx, pretrain=pretrain,
+                                                loss=LossesConfig()))
+    _, paper = bind(steps.pretrain_step)(state, batch)
+    _, warm = bind(steps.warm_start_step)(state, {**batch, **truth})
+    assert "depth_supervised" not in paper and "pose_supervised" not in paper
+    for name in ("photometric", "smoothness", "ce", "center", "offset"):
+        np.testing.assert_allclose(float(warm[name]), float(paper[name]), rtol=1e-6, err_msg=name)
+    _, depth = net.depth(state.params["depth_head"], (_float(batch["frames"][:, 1]),))
+    poses = jnp.stack(net.poses(state.params, {}, None, _float(batch["frames"][:, 1]), None,
+                                train=True)[0], axis=1)
+    sd = float(losses.supervised_depth_loss(depth, truth["depth"]))
+    sp = float(losses.supervised_pose_loss(poses, truth["motion"]))
+    assert sd > 0.1 and sp > 0.01
+    np.testing.assert_allclose(float(warm["depth_supervised"]), sd, rtol=1e-5)
+    np.testing.assert_allclose(float(warm["pose_supervised"]), sp, rtol=1e-5)
+    np.testing.assert_allclose(float(warm["loss"]), float(paper["loss"]) + 0.7 * sd + 0.3 * sp,
+                               rtol=1e-5)
 
 
 def test_supervised_pretraining_needs_true_depth_and_motion():
@@ -600,8 +637,10 @@ def test_supervised_pretraining_needs_true_depth_and_motion():
     sample = Sample(frames=np.zeros((3, 8, 16, 3), np.uint8), intrinsics=(10.0, 10.0, 7.5, 3.5),
                     semantic=np.zeros((8, 16), np.uint8), instance=np.zeros((8, 16), np.int32),
                     name="city/0001")
-    assert "depth" not in training_example(sample, from_dict({}))
+    assert "depth" not in training_example(sample, from_dict({}), warm_start=True)
     for weight, what in (("depth_supervised", "true depth"), ("pose_supervised", "camera motion")):
         config = from_dict({"pretrain": {"loss_weights": {weight: 1.0}}})
         with pytest.raises(UserError, match=f"{weight}.*{what}.*city/0001"):
-            training_example(sample, config)
+            training_example(sample, config, warm_start=True)
+        # the paper's phase after the warm start reads neither
+        assert set(training_example(sample, config)) == set(training_example(sample, from_dict({})))
