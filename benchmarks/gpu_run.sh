@@ -3,7 +3,8 @@
 #   1. adapt_step.py at the paper's sizes: 384x1408 target, 512x1024 source, ResNet-101, with the
 #      per-part breakdown;
 #   2. pretrain.py: pretraining throughput at 512x1024, global batch 6, ResNet-101, on one GPU and
-#      on all GPUs (on a one-GPU machine both are the same single GPU);
+#      on all GPUs (on a one-GPU machine both are the same single GPU); with several GPUs also
+#      one process per GPU (--processes, jax.distributed on localhost) against one process;
 #   3. (optional, SCALING=1) the image-size and replay-count sweeps of scaling.py on the GPU.
 # JSON goes to $OUT when it is set (the device machine collects it from there), else to
 # benchmarks/results/. Run from anywhere:  bash benchmarks/gpu_run.sh
@@ -53,6 +54,17 @@ if [ $((6 % NGPU)) -eq 0 ] && [ "$NGPU" -gt 1 ]; then COUNTS="1,all"; fi
 timeout 240 "$PY" benchmarks/pretrain.py --encoder 101 --size 512,1024 --batch 6 --iters 10 \
   --devices "$COUNTS" --json "$OUT_DIR/pretrain_gpu.json" \
   || echo "pretrain.py failed or timed out (rc $?)" >&2
+
+# --- 2b. several GPUs: the same global batch over one process per GPU (jax.distributed) -------
+NPROC=0
+for n in 6 3 2; do
+  if [ "$NGPU" -ge "$n" ]; then NPROC="$n"; break; fi
+done
+if [ "$NPROC" -ge 2 ]; then
+  timeout 300 "$PY" benchmarks/pretrain.py --encoder 101 --size 512,1024 --batch 6 --iters 10 \
+    --processes "$NPROC" --json "$OUT_DIR/pretrain_processes_gpu.json" \
+    || echo "pretrain.py --processes failed or timed out (rc $?)" >&2
+fi
 
 # --- 3. optional scaling sweeps on the GPU ----------------------------------------------------
 if [ "${SCALING:-0}" = "1" ]; then

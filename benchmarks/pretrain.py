@@ -10,6 +10,13 @@ each batch included, compile excluded.
   python benchmarks/pretrain.py --encoder 101 --size 512,1024 --batch 6 --devices 1,all \
       --iters 10 --json benchmarks/results/pretrain_gpu.json
   python benchmarks/pretrain.py --encoder 18 --size 64,128 --batch 4 --devices 1,2   # CPU
+
+With --processes N it compares one process on one device with N processes (jax.distributed on
+localhost, one device each: CUDA_VISIBLE_DEVICES=i on a GPU machine, the CPU with gloo
+collectives elsewhere), each loading its 1/N of the global batch; the time of a step is process
+0's.
+
+  python benchmarks/pretrain.py --encoder 18 --size 32,64 --batch 4 --processes 2 --iters 3
 """
 
 from __future__ import annotations
@@ -56,12 +63,24 @@ def synthetic_batch(batch: int, hw: tuple[int, int], num_classes: int, seed: int
 
 
 def measure(count: str, args) -> dict:
-    """Throughput on `count` devices; jax is imported here, after XLA_FLAGS is set."""
+    """Throughput on `count` devices (with --process-id: this process's `count` of the run's);
+    jax is imported here, after XLA_FLAGS is set."""
     if count != "all":
         flags = os.environ.get("XLA_FLAGS", "")
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}".strip()
 
     import jax
+
+    processes = 1
+    if args.process_id is not None:
+        from codeps_jax import distributed
+        from codeps_jax.config import DistributedConfig
+
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        distributed.initialize(DistributedConfig(enabled=True, coordinator=args.coordinator,
+                                                 num_processes=args.processes,
+                                                 process_id=args.process_id))
+        processes = jax.process_count()
 
     # Its module imports jax; imported only now, after the flag.
     from adapt_step import commit, device_peak_gb, peak_rss_gb
@@ -73,7 +92,7 @@ def measure(count: str, args) -> dict:
     from codeps_jax.state import create_train_state, make_optimizer
 
     available = jax.devices()
-    n = len(available) if count == "all" else int(count)
+    n = len(available) if count == "all" or processes > 1 else int(count)
     if n > len(available):
         raise SystemExit(f"asked for {n} devices, jax sees {len(available)}: {available}")
     if args.batch % n:
@@ -86,7 +105,9 @@ def measure(count: str, args) -> dict:
     state = create_train_state(variables, tx=tx, trainable=tuple(variables["params"]), key=k_state)
     step = steps.make_pretrain_step(net, tx, PretrainConfig(), LossesConfig(), devices)
     state = step.place_state(state)
-    host_batch = synthetic_batch(args.batch, args.size, net.num_classes)
+    # this process's rows of the global batch (all of them in a one-process run)
+    host_batch = synthetic_batch(args.batch // processes, args.size, net.num_classes,
+                                 seed=jax.process_index())
 
     times = []
     for _ in range(args.iters + 1):  # call 0 compiles (and traces: inside the conv choice)
@@ -96,7 +117,7 @@ def measure(count: str, args) -> dict:
         jax.block_until_ready(terms)
         times.append(time.perf_counter() - t)
     median_s = statistics.median(times[1:])
-    return {"devices": n, "device": str(devices[0].device_kind), "platform": devices[0].platform,
+    return {"processes": processes, "devices": n, "device": str(devices[0].device_kind), "platform": devices[0].platform,
             "encoder": args.encoder, "conv": args.conv, "size": list(args.size), "batch": args.batch,
             "per_device_batch": args.batch // n, "iters": args.iters, "median_s": median_s,
             "min_s": min(times[1:]), "max_s": max(times[1:]), "compile_s": times[0],
@@ -115,12 +136,22 @@ def main(argv=None) -> dict:
                     help="comma-separated device counts, or 'all' (one process each)")
     ap.add_argument("--conv", choices=("auto", "xla", "im2col"), default="auto",
                     help="convolution lowering (auto: im2col on the CPU where it is faster, else XLA's kernels)")
+    ap.add_argument("--processes", type=int, default=None,
+                    help="compare 1 process with this many (one device each) instead of --devices")
+    ap.add_argument("--coordinator", default=None, help=argparse.SUPPRESS)  # the children's
+    ap.add_argument("--process-id", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     if args.iters < 1 or args.batch < 1:
         ap.error("--iters and --batch must be >= 1")
+    if args.processes is not None and (args.processes < 2 or args.batch % args.processes):
+        ap.error(f"--processes must be >= 2 and divide --batch {args.batch}")
 
-    if len(args.devices) == 1:
+    if args.process_id is not None:  # one process of a --processes run
+        runs = [measure("1", args)]
+    elif args.processes is not None:
+        runs = _multi_process(args)
+    elif len(args.devices) == 1:
         runs = [measure(args.devices[0], args)]
     else:
         runs = []
@@ -132,10 +163,13 @@ def main(argv=None) -> dict:
                 subprocess.run([sys.executable, __file__, *passthrough, "--devices", count,
                                 "--json", str(out)], check=True)
                 runs.extend(json.loads(out.read_text())["runs"])
+    if args.process_id not in (None, 0):  # process 0 reports the run
+        return {"runs": runs}
     base = next((r for r in runs if r["devices"] == 1), None)
     for r in runs:
         r["speedup"] = None if base is None else r["images_per_s"] / base["images_per_s"]
-        print(f"{r['devices']} x {r['device']}: {r['images_per_s']:.2f} images/s "
+        print(f"{r['processes']} process(es), {r['devices']} x {r['device']}: "
+              f"{r['images_per_s']:.2f} images/s "
               f"(step {r['median_s'] * 1e3:.0f} ms, compile {r['compile_s']:.0f} s"
               + ("" if r["speedup"] is None else f", speedup {r['speedup']:.2f}") + ")", flush=True)
     result = {"encoder": args.encoder, "conv": args.conv, "size": list(args.size), "batch": args.batch,
@@ -144,6 +178,38 @@ def main(argv=None) -> dict:
 
     write_json(args.json, result)
     return result
+
+
+def _multi_process(args) -> list[dict]:
+    """One process on one device, then `args.processes` processes on localhost."""
+    import socket
+
+    passthrough = ["--encoder", str(args.encoder), "--size", ",".join(map(str, args.size)),
+                   "--batch", str(args.batch), "--iters", str(args.iters), "--conv", args.conv]
+    runs = []
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "one.json"
+        subprocess.run([sys.executable, __file__, *passthrough, "--devices", "1", "--json",
+                        str(out)], check=True, env=dict(os.environ, CUDA_VISIBLE_DEVICES="0"))
+        runs.extend(json.loads(out.read_text())["runs"])
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        out = Path(tmp) / "many.json"
+        children = [subprocess.Popen(
+            [sys.executable, __file__, *passthrough, "--processes", str(args.processes),
+             "--coordinator", f"127.0.0.1:{port}", "--process-id", str(i), "--json", str(out)],
+            env=dict(os.environ, CUDA_VISIBLE_DEVICES=str(i))) for i in range(args.processes)]
+        try:
+            codes = [c.wait() for c in children]
+        finally:
+            for c in children:
+                if c.poll() is None:
+                    c.kill()
+        if any(codes):
+            raise SystemExit(f"the {args.processes} processes exited with {codes}")
+        runs.extend(json.loads(out.read_text())["runs"])
+    return runs
 
 
 if __name__ == "__main__":

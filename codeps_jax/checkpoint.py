@@ -111,7 +111,9 @@ def save_model(out_dir: str | os.PathLike, variables: Mapping[str, Any],
     """Write network variables (orbax, under out_dir/model) and out_dir/architecture.json.
 
     Args:
-      out_dir: target directory (created; an existing model there is replaced).
+      out_dir: target directory (created; an existing model there is replaced). In a
+        multi-process run every process calls this with the same variables; orbax synchronises
+        them and process 0 writes the files.
       variables: {"params": ..., "batch_stats": ...} as `CoDEPSNet.init` returns.
       architecture: as `architecture_of` returns.
 
@@ -126,11 +128,12 @@ def save_model(out_dir: str | os.PathLike, variables: Mapping[str, Any],
     check_variables(net, variables)
     out_dir.mkdir(parents=True, exist_ok=True)
     tree = jax.tree.map(lambda x: np.asarray(x, np.float32), dict(variables))
-    with ocp.StandardCheckpointer() as checkpointer:
+    with ocp.StandardCheckpointer() as checkpointer:  # multi-process: all call it, process 0 writes
         checkpointer.save(out_dir / MODEL_DIR, tree, force=True)
-    tmp = out_dir / (ARCHITECTURE_FILE + ".tmp")
-    tmp.write_text(json.dumps(architecture_of(net), indent=2) + "\n")
-    tmp.replace(out_dir / ARCHITECTURE_FILE)
+    if jax.process_index() == 0:
+        tmp = out_dir / (ARCHITECTURE_FILE + ".tmp")
+        tmp.write_text(json.dumps(architecture_of(net), indent=2) + "\n")
+        tmp.replace(out_dir / ARCHITECTURE_FILE)
     return out_dir
 
 

@@ -112,6 +112,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--init-pose-encoder", default=None, metavar="PTH",
                    help="the same for the pose encoder (conv1 repeated over both frames, halved)")
     p.add_argument("--out", required=True)
+    d = p.add_argument_group("multi-process data parallelism (config section 'distributed')")
+    d.add_argument("--distributed", action="store_true",
+                   help="one of several processes (jax.distributed): the global batch is split "
+                        "over all of them; SLURM, Open MPI and TPU pods are detected, elsewhere "
+                        "give the next three")
+    d.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="process 0's address and a free port, the same for every process")
+    d.add_argument("--num-processes", type=int, default=None, metavar="N")
+    d.add_argument("--process-id", type=int, default=None, metavar="I", help="0 .. N-1")
 
     p = add("adapt", "Online continual adaptation to the target stream; protocols 1-3.")
     config_args(p)
@@ -123,6 +132,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--intrinsics", type=_intrinsics, default=None,
                    help="FX,FY,CX,CY in pixels of the original stream images")
     p.add_argument("--method", default=None, help="name in metrics.json (default: config 'method')")
+    p.add_argument("--distributed", action="store_true", help=argparse.SUPPRESS)
 
     p = add("evaluate", "Evaluate a checkpoint (frozen) on the target stream and the source val split.")
     config_args(p)
@@ -181,10 +191,30 @@ def _load_checkpoint(path: str, config=None):
     return net, variables
 
 
+def _distributed_overrides(args) -> list[str]:
+    """The multi-process flags as config overrides (they win over the config's section)."""
+    flags = {"enabled": "true" if args.distributed else None, "coordinator": args.coordinator,
+             "num_processes": args.num_processes, "process_id": args.process_id}
+    return [f"distributed.{k}={v}" for k, v in flags.items() if v is not None]
+
+
 def cmd_pretrain(args) -> int:
+    from codeps_jax.config import load_config
+
+    config = load_config(args.config, [*args.overrides, *_distributed_overrides(args)])
+    d = config.distributed
+    if not d.enabled and (d.coordinator or d.num_processes is not None
+                          or d.process_id is not None):
+        raise UserError("--coordinator / --num-processes / --process-id (config section "
+                        "'distributed') need --distributed (distributed.enabled: true)")
+    if d.enabled:  # before anything touches a device
+        from codeps_jax import distributed
+
+        distributed.initialize(d)
+        if not distributed.is_main_process():
+            logging.getLogger("codeps_jax").setLevel(logging.WARNING)
     from codeps_jax.pretrain import build_net, initial_variables, pretrain
 
-    config = _load_config(args)
     variables = None if args.init is None else _load_checkpoint(args.init, config)[1]
     if args.init_encoder or args.init_pose_encoder:
         from codeps_jax.convert import with_torchvision_encoders
@@ -194,7 +224,10 @@ def cmd_pretrain(args) -> int:
             encoder=args.init_encoder, pose_encoder=args.init_pose_encoder)
     out = _writable(args.out)
     pretrain(config, out, variables=variables)
-    print(f"pretrained model written to {out}")
+    import jax
+
+    if jax.process_index() == 0:
+        print(f"pretrained model written to {out}")
     return 0
 
 
@@ -202,6 +235,9 @@ def cmd_adapt(args) -> int:
     from codeps_jax import online, report
 
     config = _load_config(args)
+    if args.distributed or config.distributed.enabled:
+        raise UserError("the online adaptation runs in one process (one robot, one camera): "
+                        "--distributed (distributed.enabled) is for `codeps-jax pretrain` only")
     if args.stream is not None:
         if args.intrinsics is None and config.target.intrinsics is None:
             raise UserError("--stream needs --intrinsics FX,FY,CX,CY (or target.intrinsics in the config)")

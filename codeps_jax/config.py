@@ -242,6 +242,19 @@ class StageConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class DistributedConfig:
+    """Multi-process data-parallel pretraining (`jax.distributed`); the online adaptation is one
+    process. The coordinator, process count and id are detected on SLURM, Open MPI and TPU pods
+    when null; elsewhere give all three."""
+    enabled: bool = False
+    coordinator: str | None = None  # HOST:PORT of process 0's coordinator service
+    num_processes: int | None = None
+    process_id: int | None = None
+    initialization_timeout_s: int = 300  # how long to wait for every process to join
+    heartbeat_timeout_s: int = 100  # a process silent this long is dead: the others stop
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     method: str = "codeps"
     seed: int = 0
@@ -255,6 +268,7 @@ class Config:
     adapt: AdaptConfig = AdaptConfig()
     replay_buffer: ReplayBufferConfig = ReplayBufferConfig()
     eval: EvalConfig = EvalConfig()
+    distributed: DistributedConfig = DistributedConfig()
     cache_dir: str | None = None
 
     def validate(self) -> "Config":
@@ -289,6 +303,14 @@ class Config:
              self.pretrain.loss_weights.pose_supervised >= 0),
             ("pretrain.supervised_steps",
              self.pretrain.supervised_steps is None or self.pretrain.supervised_steps >= 0),
+            ("distributed.coordinator", self.distributed.coordinator is None
+             or _is_host_port(self.distributed.coordinator)),
+            ("distributed.num_processes",
+             self.distributed.num_processes is None or self.distributed.num_processes >= 1),
+            ("distributed.process_id", self.distributed.process_id is None
+             or 0 <= self.distributed.process_id < (self.distributed.num_processes or 1 << 30)),
+            ("distributed.initialization_timeout_s", self.distributed.initialization_timeout_s >= 1),
+            ("distributed.heartbeat_timeout_s", self.distributed.heartbeat_timeout_s >= 1),
             ("replay_buffer.target_size", self.replay_buffer.target_size >= 1),
             ("replay_buffer.source_size", self.replay_buffer.source_size >= 1),
         ]
@@ -299,6 +321,11 @@ class Config:
             if module not in TrainableConfig.__dataclass_fields__:
                 raise ConfigError(f"config key 'adapt.ema.modules' names unknown module {module!r}")
         return self
+
+
+def _is_host_port(address: str) -> bool:
+    host, sep, port = address.rpartition(":")
+    return bool(sep and host and port.isdigit() and 0 < int(port) < 65536)
 
 
 def _get(obj: Any, dotted: str) -> Any:

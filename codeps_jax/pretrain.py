@@ -12,7 +12,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from codeps_jax import steps
+from codeps_jax import distributed, steps
 from codeps_jax.batches import panoptic_targets
 from codeps_jax.checkpoint import architecture_of, check_variables, save_model
 from codeps_jax.config import Config, dump_config
@@ -86,11 +86,16 @@ def pretrain(config: Config, out_dir: Path, *, dataset: Any = None, variables: d
     paper), the rest the paper's pretraining (`steps.pretrain_step`); each phase starts from a
     fresh optimizer state.
 
+    In a multi-process run (`distributed.initialize` first) every process calls this with the
+    same config and `variables`: each loads only its rows of each global batch
+    (`distributed.source_positions`), the state lives on the global mesh, and process 0 alone
+    shows progress and writes the files other than the model's.
+
     Returns (net, variables). `out_dir` then holds `model/` + `architecture.json` (loadable by
     adapt / evaluate / predict), `config.yaml` and `pretrain_log.json` (loss per logged step).
     """
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir.mkdir(parents=True, exist_ok=True)  # every process: orbax writes there from several
     dataset = dataset if dataset is not None else open_data(config.source, config.cache_dir)
     hw = config.source.hw or dataset[0].hw
     check_size(hw, "source")
@@ -102,8 +107,11 @@ def pretrain(config: Config, out_dir: Path, *, dataset: Any = None, variables: d
         check_variables(net, variables, where="initial variables")
     tx = make_optimizer(config.pretrain.lr)
     state = create_train_state(variables, tx=tx, trainable=tuple(variables["params"]), key=k_state)
-    rng = np.random.default_rng(config.seed)
-    bs = config.pretrain.batch_size
+    main = distributed.is_main_process()
+    # this process's rows of each global batch; the same indices as one process loads, when one
+    local_bs = distributed.local_batch_size(config.pretrain.batch_size)
+    indices = distributed.source_positions(np.random.default_rng(config.seed), len(dataset),
+                                           local_bs, jax.process_index(), jax.process_count())
     n_warm = warm_start_steps(config)
     # (name, first step, end, is the warm start): each phase its own step and a fresh optimizer
     phases = [p for p in (("warm start", 0, n_warm, True),
@@ -111,8 +119,7 @@ def pretrain(config: Config, out_dir: Path, *, dataset: Any = None, variables: d
     history = []
     t0 = time.perf_counter()
     bar = tqdm(total=config.pretrain.steps, desc="pretrain", dynamic_ncols=True,
-               disable=not show_progress)
-    order = np.zeros(0, np.int64)
+               disable=not (show_progress and main))
     for name, start, end, warm_start in phases:
         step = steps.make_pretrain_step(net, tx, config.pretrain, config.losses,
                                         warm_start=warm_start)
@@ -120,10 +127,8 @@ def pretrain(config: Config, out_dir: Path, *, dataset: Any = None, variables: d
         bar.set_description(name)
         for it in range(start, end):
             examples = []
-            while len(examples) < bs:
-                if len(order) == 0:  # epochs of a fresh permutation
-                    order = rng.permutation(len(dataset))
-                i, order = int(order[0]), order[1:]
+            while len(examples) < local_bs:
+                i = next(indices)
                 try:
                     examples.append(training_example(resize_sample(dataset[i], hw), config,
                                                      warm_start=warm_start))
@@ -139,9 +144,10 @@ def pretrain(config: Config, out_dir: Path, *, dataset: Any = None, variables: d
     bar.close()
     elapsed = time.perf_counter() - t0
     variables = jax.device_get({"params": state.params, "batch_stats": state.batch_stats})
-    save_model(out_dir, variables, architecture_of(net))
-    (out_dir / "config.yaml").write_text(dump_config(config))
-    (out_dir / "pretrain_log.json").write_text(json.dumps(
-        {"steps": config.pretrain.steps, "seconds": elapsed, "rejected": int(state.rejected),
-         "history": history}, indent=1))
+    save_model(out_dir, variables, architecture_of(net))  # every process: orbax synchronises them
+    if main:
+        (out_dir / "config.yaml").write_text(dump_config(config))
+        (out_dir / "pretrain_log.json").write_text(json.dumps(
+            {"steps": config.pretrain.steps, "seconds": elapsed, "rejected": int(state.rejected),
+             "processes": jax.process_count(), "history": history}, indent=1))
     return net, variables
