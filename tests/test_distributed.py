@@ -124,11 +124,10 @@ def test_two_processes_train_what_one_process_trains_on_the_same_global_batch(tm
     (One device against two differs by reduction-order rounding: test_steps measures that.)"""
     port, two, one = _free_port(), tmp_path / "two", tmp_path / "one"
     with _processes() as procs:
-        pair = [_start(procs, two, f"p{i}", 2, f"127.0.0.1:{port}", 2, i, 120) for i in (0, 1)]
-        for i, p in enumerate(pair):
-            assert _wait(p, two, f"p{i}", 1500) == 0, (two / f"p{i}.err").read_text()[-3000:]
+        pair = [_start(procs, two, f"p{i}", 2, f"127.0.0.1:{port}", 2, i, 300) for i in (0, 1)]
         ref = _start(procs, one, "p0", 2, devices=2)
-        assert _wait(ref, one, "p0", 1500) == 0, (one / "p0.err").read_text()[-3000:]
+        for out, i, p in ((two, 0, pair[0]), (two, 1, pair[1]), (one, 0, ref)):
+            assert _wait(p, out, f"p{i}", 1500) == 0, (out / f"p{i}.err").read_text()[-3000:]
     p0, p1, single = (_flat(d / f"params-{i}.npz") for d, i in ((two, 0), (two, 1), (one, 0)))
     assert p0.keys() == p1.keys() == single.keys() and len(p0) > 10
     for k in p0:
