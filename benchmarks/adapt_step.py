@@ -7,16 +7,27 @@ protocol-1 metrics. Warm-up (compile) is excluded and reported separately.
 
   python benchmarks/adapt_step.py --target-size 96,352 --source-size 128,256 --encoder 101 \
       --iters 7 --json benchmarks/results/adapt_cpu_small.json
+
+`--compare-torch` runs this program and the torch-eager re-timing of the PyTorch release
+(`torch_reference.py`, its release workload and its lean one) side by side: each in a process of
+its own (so that every peak RSS is one program's), one after the other, `--repeats` times in a
+rotating order, and prints the ratios of the medians:
+
+  python benchmarks/adapt_step.py --compare-torch --encoder 101 --target-size 96,352 \
+      --source-size 128,256 --iters 3 --repeats 3 --json benchmarks/results/compare_96x352.json
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import resource
 import statistics
 import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -42,8 +53,22 @@ def parse_hw(text):
     return h, w
 
 
+ROOT = Path(__file__).resolve().parents[1]
+
+
 def peak_rss_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 ** 2
+
+
+def current_rss_gb() -> float | None:
+    """Resident set size now (Linux /proc), to tell the compile peak from the steady state."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024 ** 2
+    except OSError:
+        return None
+    return None
 
 
 def device_peak_gb() -> float | None:
@@ -78,6 +103,60 @@ def timed(fn, *args, iters=3):
         jax.block_until_ready(fn(*args))
         times.append(time.perf_counter() - t)
     return compile_s, statistics.median(times)
+
+
+def cost_analysis(step, state, batch):
+    """XLA's static cost estimate of the compiled step: flops, bytes accessed (totals)."""
+    compiled = step.lower(state, batch).compile()
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    keys = ("flops", "transcendentals", "bytes accessed")
+    return {k.replace(" ", "_"): float(cost[k]) for k in keys if k in cost}
+
+
+def _op_kind(name: str) -> str:
+    """An HLO instruction's kind from its name: "convolution.12" -> "convolution",
+    "loop_add_fusion.3" -> "loop_add_fusion"."""
+    base = name.split(".")[0]
+    return base.rstrip("_0123456789") or base
+
+
+def profile_top(trace_dir, top, frames):
+    """Sums the host trace's events by name and by op kind (self time: an event's duration less
+    that of the events nested in it on the same thread), per frame, largest first."""
+    files = sorted(Path(trace_dir).rglob("*.xplane.pb"), key=lambda f: f.stat().st_mtime)
+    if not files:
+        return {"error": f"no .xplane.pb under {trace_dir}"}
+    data = jax.profiler.ProfileData.from_file(str(files[-1]))
+    by_name, by_kind, total = {}, {}, 0.0
+    for plane in data.planes:
+        for line in plane.lines:
+            events = sorted(((e.start_ns, e.duration_ns, e.name) for e in line.events),
+                            key=lambda e: (e[0], -e[1]))
+            stack = []  # [end_ns, name, child_ns]
+            def close(entry):
+                self_ns = entry[3] - entry[2]
+                by_name[entry[1]] = by_name.get(entry[1], 0.0) + self_ns
+            for start, dur, name in events:
+                while stack and stack[-1][0] <= start:
+                    close(stack.pop())
+                if stack:
+                    stack[-1][2] += dur
+                stack.append([start + dur, name, 0.0, dur])
+            while stack:
+                close(stack.pop())
+    skip = ("PjitFunction", "ExecuteHelper", "PjRtCpu", "TfrtCpu", "ThunkExecutor", "$")
+    for name, ns in by_name.items():
+        if name.startswith(skip):
+            continue
+        by_kind[_op_kind(name)] = by_kind.get(_op_kind(name), 0.0) + ns
+        total += ns
+    def rows(d):
+        items = sorted(d.items(), key=lambda kv: -kv[1])[:top]
+        return [{"name": k, "s_per_frame": v / 1e9 / frames, "share": v / total if total else 0.0}
+                for k, v in items]
+    return {"trace": str(files[-1]), "total_s_per_frame": total / 1e9 / frames,
+            "by_kind": rows(by_kind), "by_name": rows(by_name)}
 
 
 def breakdown(net, variables, batch, adapt, iters):
@@ -139,7 +218,23 @@ def main(argv=None):
     ap.add_argument("--conv", choices=IMPLEMENTATIONS, default="auto",
                     help="convolution lowering (auto: im2col on the CPU where it is faster, else XLA's kernels)")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--profile", default=None, metavar="DIR",
+                    help="after the timing, trace 2 frames into DIR (jax.profiler) and add the "
+                         "step's top ops by self time and its XLA cost analysis to the JSON")
+    ap.add_argument("--profile-top", type=int, default=25)
+    cmp = ap.add_argument_group("side-by-side comparison with torch (--compare-torch)")
+    cmp.add_argument("--compare-torch", action="store_true",
+                     help="run this program and torch_reference.py alternately, print the ratios")
+    cmp.add_argument("--repeats", type=int, default=3, help="alternations (medians over them)")
+    cmp.add_argument("--torch-workloads", default="release,lean",
+                     help="torch_reference.py workloads to run: release, lean or both")
+    cmp.add_argument("--torch-threads", type=int, default=2)
+    cmp.add_argument("--variant", action="append", default=[], metavar="NAME=XLA_FLAGS",
+                     help="also time our program with these XLA_FLAGS (repeatable); the plain "
+                          "run (named ours) uses the inherited environment")
     args = ap.parse_args(argv)
+    if args.compare_torch:
+        return compare_torch(args)
     with conv_implementation(args.conv):  # steps are traced on their first call, inside
         return _run(args)
 
@@ -199,13 +294,24 @@ def _run(args):
         "target_size": [ht, wt], "source_size": [hs, ws], "encoder": args.encoder,
         "conv": args.conv,
         "device": str(jax.devices()[0].device_kind), "platform": platform.processor() or platform.machine(),
-        "cpu_count": __import__("os").cpu_count(), "jax": jax.__version__, "commit": commit(),
+        "cpu_count": os.cpu_count(), "jax": jax.__version__, "commit": commit(),
         "iters": len(totals), "median_s": statistics.median(totals), "min_s": min(totals),
         "max_s": max(totals), "frames_per_s": 1.0 / statistics.median(totals),
         "compile_s": compile_s, "peak_rss_gb": peak_rss_gb(), "peak_device_gb": device_peak_gb(),
+        "rss_after_timing_gb": current_rss_gb(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "program": "ours", "times_s": totals, "load_avg": list(os.getloadavg()),
         "breakdown": {"host": statistics.median(hosts)},
     }
     print(json.dumps(result, indent=1), flush=True)  # the headline numbers, before the breakdown
+    if args.profile:
+        batch = assemble_batch(frame(98), target, source, config)
+        result["cost_analysis"] = cost_analysis(step, state, batch)
+        with jax.profiler.trace(args.profile):
+            for i in range(2):
+                state, _ = iteration(state, frame(200 + i))
+        result["profile_top"] = profile_top(args.profile, args.profile_top, frames=2)
+        print(json.dumps({k: result[k] for k in ("cost_analysis", "profile_top")}, indent=1),
+              flush=True)
     if not args.no_breakdown:
         # the state's arrays, not `variables`: those were donated to the first step
         current = {"params": state.params, "batch_stats": state.batch_stats}
@@ -215,6 +321,111 @@ def _run(args):
     print(json.dumps(result, indent=1))
     write_json(args.json, result)
     return result
+
+
+def _child_env(xla_flags=None):
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")]))
+    if xla_flags is not None:
+        env["XLA_FLAGS"] = xla_flags
+    return env
+
+
+def _run_child(cmd, env, json_path):
+    """Runs one benchmark process; returns its JSON (raises with its output's tail if it fails)."""
+    proc = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} exited with {proc.returncode}:\n"
+                           f"{(proc.stdout + proc.stderr)[-4000:]}")
+    return json.loads(Path(json_path).read_text())
+
+
+def compare_programs(args):
+    """{name: (command without --json, env)} of the programs compared."""
+    size = ["--encoder", str(args.encoder), "--target-size", ",".join(map(str, args.target_size)),
+            "--source-size", ",".join(map(str, args.source_size)), "--iters", str(args.iters)]
+    ours = [sys.executable, str(Path(__file__).resolve()), *size, "--no-breakdown",
+            "--conv", args.conv]
+    programs = {"ours": (ours, _child_env())}
+    for spec in args.variant:
+        name, sep, flags = spec.partition("=")
+        if not sep or not name or name == "ours" or name.startswith("torch"):
+            raise SystemExit(f"--variant {spec!r}: expected NAME=XLA_FLAGS with a new NAME")
+        programs[name] = (ours, _child_env(flags))
+    for workload in filter(None, args.torch_workloads.split(",")):
+        if workload not in ("release", "lean"):
+            raise SystemExit(f"--torch-workloads: {workload!r} is not release or lean")
+        cmd = [sys.executable, str(ROOT / "benchmarks" / "torch_reference.py"), *size,
+               "--threads", str(args.torch_threads)] + (["--lean"] if workload == "lean" else [])
+        programs[f"torch_{workload}"] = (cmd, _child_env())
+    return programs
+
+
+def compare_torch(args):
+    """Alternates the programs (rotating their order every repeat), then medians and ratios."""
+    if args.repeats < 1:
+        raise SystemExit("--repeats must be >= 1")
+    programs = compare_programs(args)
+    names = list(programs)
+    runs = {name: [] for name in names}
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(args.repeats):
+            order = names[r % len(names):] + names[:r % len(names)]
+            for name in order:
+                cmd, env = programs[name]
+                path = Path(tmp) / f"{name}_{r}.json"
+                load = os.getloadavg()[0]
+                out = _run_child(cmd + ["--json", str(path)], env, path)
+                out["load_avg_before"] = load
+                runs[name].append(out)
+                print(f"repeat {r}: {name:14s} {out['median_s']:8.3f} s/frame  "
+                      f"peak RSS {out['peak_rss_gb']:.2f} GB  load {load:.1f}", flush=True)
+    summary = {}
+    for name in names:
+        summary[name] = {
+            "median_s": statistics.median(run["median_s"] for run in runs[name]),
+            "medians_s": [run["median_s"] for run in runs[name]],
+            "peak_rss_gb": max(run["peak_rss_gb"] for run in runs[name]),
+        }
+        if "compile_s" in runs[name][0]:
+            summary[name]["compile_s"] = statistics.median(run["compile_s"] for run in runs[name])
+    ratios = {}
+    for name in names:
+        if name.startswith("torch"):
+            continue
+        for torch_name in (n for n in names if n.startswith("torch")):
+            t, o = summary[torch_name], summary[name]
+            ratios[f"{torch_name}/{name}"] = {"speed": t["median_s"] / o["median_s"],
+                                             "rss": o["peak_rss_gb"] / t["peak_rss_gb"]}
+    result = {
+        "target_size": list(args.target_size), "source_size": list(args.source_size),
+        "encoder": args.encoder, "iters": args.iters, "repeats": args.repeats, "conv": args.conv,
+        "cpu_count": os.cpu_count(), "platform": platform.processor() or platform.machine(),
+        "jax": jax.__version__, "commit": commit(), "variants": args.variant,
+        "load_avg_end": list(os.getloadavg()), "summary": summary, "ratios": ratios, "runs": runs,
+    }
+    print(compare_table(result))
+    write_json(args.json, result)
+    return result
+
+
+def compare_table(result):
+    """The summary as a Markdown table: s/frame, peak RSS, and each ratio."""
+    lines = [f"encoder ResNet-{result['encoder']}, target {result['target_size']}, source "
+             f"{result['source_size']}, {result['repeats']} alternations x {result['iters']} frames, "
+             f"load average at the end {result['load_avg_end'][0]:.2f}", "",
+             "| program | median s/frame | per-repeat medians | peak RSS GB | compile s |",
+             "|---|---:|---|---:|---:|"]
+    for name, s in result["summary"].items():
+        compile_s = f"{s['compile_s']:.1f}" if "compile_s" in s else "-"
+        lines.append(f"| {name} | {s['median_s']:.3f} | "
+                     f"{', '.join(f'{v:.3f}' for v in s['medians_s'])} | {s['peak_rss_gb']:.2f} | "
+                     f"{compile_s} |")
+    lines += ["", "| ratio | speed-up (torch s / ours s) | memory (ours RSS / torch RSS) |",
+              "|---|---:|---:|"]
+    for name, r in result["ratios"].items():
+        lines.append(f"| {name} | {r['speed']:.2f}x | {r['rss']:.2f}x |")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
