@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import statistics
 import subprocess
 import sys
 from pathlib import Path
@@ -159,3 +160,52 @@ def test_photometric_floor_ranks_the_truth_first_and_scores_a_checkpoint(tmp_pat
     assert set(row) == {"abs_rel", "depth_to_true", "translation_to_true", "pred_depth_pred_pose",
                         "pred_depth_scaled_true_pose", "true_depth_pred_pose"}
     assert all(_positive_finite(v) for v in row.values()), row
+
+
+def _run_script(name, *args, out):
+    proc = subprocess.run([sys.executable, str(BENCH / name), *args, "--json", str(out)],
+                          cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=TIMEOUT_S)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    return json.loads(out.read_text())
+
+
+# the sizes of the adapt_step test above: its compiled step is in the persistent cache
+TINY = ("--encoder", "18", "--target-size", "32,64", "--source-size", "32,64")
+
+
+@pytest.mark.parametrize("lean", [False, True], ids=["release", "lean"])
+def test_torch_reference_runs_the_release_passes_or_the_lean_ones(tmp_path, lean):
+    r = _run_script("torch_reference.py", *TINY, "--iters", "2", "--warmup", "1",
+                    *(["--lean"] if lean else []), out=tmp_path / "torch.json")
+    assert r["workload"] == ("lean" if lean else "release") and r["threads"] == 2
+    assert (r["target_size"], r["source_size"], r["encoder"]) == ([32, 64], [32, 64], 18)
+    # release: 3 evaluations (1 + 2 + 2 images) + 4 triplets x 3 frames (1 + 2 + 2 + 3 images)
+    # + the mixed pair; lean: one pass at each size over the 7 images the losses use
+    assert (r["encoder_passes"], r["encoder_images"]) == ((2, 7) if lean else (16, 31))
+    assert r["iters"] == 2 and len(r["times_s"]) == 2 and r["loss_finite"] is True
+    for key in ("median_s", "min_s", "max_s", "peak_rss_gb"):
+        assert _positive_finite(r[key]), (key, r[key])
+    assert r["min_s"] <= r["median_s"] <= r["max_s"]
+
+
+def test_compare_torch_alternates_the_programs_and_reports_ratios(tmp_path):
+    r = _run_script("adapt_step.py", "--compare-torch", *TINY, "--iters", "1", "--repeats", "2",
+                    out=tmp_path / "compare.json")
+    names = ["ours", "torch_release", "torch_lean"]
+    assert list(r["summary"]) == names and r["repeats"] == 2
+    for name in names:
+        runs = r["runs"][name]
+        assert len(runs) == 2
+        medians = [run["median_s"] for run in runs]
+        assert r["summary"][name]["medians_s"] == medians
+        assert r["summary"][name]["median_s"] == pytest.approx(statistics.median(medians))
+        assert r["summary"][name]["peak_rss_gb"] == max(run["peak_rss_gb"] for run in runs)
+        assert all(_positive_finite(run["peak_rss_gb"]) for run in runs)
+    assert [run["program"] for run in r["runs"]["ours"]] == ["ours", "ours"]
+    assert {run["workload"] for run in r["runs"]["torch_lean"]} == {"lean"}
+    assert r["runs"]["torch_release"][0]["encoder_images"] == 31
+    for torch_name in names[1:]:
+        ratio = r["ratios"][f"{torch_name}/ours"]
+        t, o = r["summary"][torch_name], r["summary"]["ours"]
+        assert ratio["speed"] == pytest.approx(t["median_s"] / o["median_s"])
+        assert ratio["rss"] == pytest.approx(o["peak_rss_gb"] / t["peak_rss_gb"])
