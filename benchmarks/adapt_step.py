@@ -122,35 +122,36 @@ def _op_kind(name: str) -> str:
 
 
 def profile_top(trace_dir, top, frames):
-    """Sums the host trace's events by name and by op kind (self time: an event's duration less
-    that of the events nested in it on the same thread), per frame, largest first."""
+    """Sums the XLA threads' events of a trace by instruction name and by op kind (self time: an
+    event's duration less that of the events nested in it), per frame, largest first."""
     files = sorted(Path(trace_dir).rglob("*.xplane.pb"), key=lambda f: f.stat().st_mtime)
     if not files:
         return {"error": f"no .xplane.pb under {trace_dir}"}
     data = jax.profiler.ProfileData.from_file(str(files[-1]))
-    by_name, by_kind, total = {}, {}, 0.0
+    by_name = {}
     for plane in data.planes:
         for line in plane.lines:
-            events = sorted(((e.start_ns, e.duration_ns, e.name) for e in line.events),
+            if not line.name.startswith("tf_XLA"):  # the python thread: dispatch, not ops
+                continue
+            events = sorted(((e.start_ns, e.duration_ns, e.name) for e in line.events
+                             if e.duration_ns > 0 and not e.name.startswith(
+                                 ("end: ", "ThreadpoolListener"))),
                             key=lambda e: (e[0], -e[1]))
-            stack = []  # [end_ns, name, child_ns]
-            def close(entry):
-                self_ns = entry[3] - entry[2]
-                by_name[entry[1]] = by_name.get(entry[1], 0.0) + self_ns
+            stack = []  # [end_ns, name, nested_ns, duration_ns]
             for start, dur, name in events:
                 while stack and stack[-1][0] <= start:
-                    close(stack.pop())
+                    end, done, nested, d = stack.pop()
+                    by_name[done] = by_name.get(done, 0.0) + d - nested
                 if stack:
                     stack[-1][2] += dur
                 stack.append([start + dur, name, 0.0, dur])
-            while stack:
-                close(stack.pop())
-    skip = ("PjitFunction", "ExecuteHelper", "PjRtCpu", "TfrtCpu", "ThunkExecutor", "$")
+            for end, done, nested, d in stack:
+                by_name[done] = by_name.get(done, 0.0) + d - nested
+    by_kind = {}
     for name, ns in by_name.items():
-        if name.startswith(skip):
-            continue
         by_kind[_op_kind(name)] = by_kind.get(_op_kind(name), 0.0) + ns
-        total += ns
+    total = sum(by_name.values())
+
     def rows(d):
         items = sorted(d.items(), key=lambda kv: -kv[1])[:top]
         return [{"name": k, "s_per_frame": v / 1e9 / frames, "share": v / total if total else 0.0}
