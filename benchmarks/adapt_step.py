@@ -121,6 +121,11 @@ def _op_kind(name: str) -> str:
     return base.rstrip("_0123456789") or base
 
 
+# events of the XLA threads that are no op's work: end markers, thread-pool bookkeeping, the
+# executor's waits for its thunks and the thread pools' waits for their tasks
+_NOT_OPS = ("end: ", "ThreadpoolListener", "ThunkExecutor::Execute", "SlinkyThreadPool::Await")
+
+
 def profile_top(trace_dir, top, frames):
     """Sums the XLA threads' events of a trace by instruction name and by op kind (self time: an
     event's duration less that of the events nested in it), per frame, largest first."""
@@ -134,8 +139,7 @@ def profile_top(trace_dir, top, frames):
             if not line.name.startswith("tf_XLA"):  # the python thread: dispatch, not ops
                 continue
             events = sorted(((e.start_ns, e.duration_ns, e.name) for e in line.events
-                             if e.duration_ns > 0 and not e.name.startswith(
-                                 ("end: ", "ThreadpoolListener"))),
+                             if e.duration_ns > 0 and not e.name.startswith(_NOT_OPS)),
                             key=lambda e: (e[0], -e[1]))
             stack = []  # [end_ns, name, nested_ns, duration_ns]
             for start, dur, name in events:
@@ -390,14 +394,13 @@ def compare_torch(args):
         }
         if "compile_s" in runs[name][0]:
             summary[name]["compile_s"] = statistics.median(run["compile_s"] for run in runs[name])
-    ratios = {}
-    for name in names:
-        if name.startswith("torch"):
-            continue
-        for torch_name in (n for n in names if n.startswith("torch")):
-            t, o = summary[torch_name], summary[name]
-            ratios[f"{torch_name}/{name}"] = {"speed": t["median_s"] / o["median_s"],
-                                             "rss": o["peak_rss_gb"] / t["peak_rss_gb"]}
+    # "A/B": speed = A's s/frame / B's (> 1: B is faster), rss = B's peak RSS / A's
+    pairs = [(t, o) for o in names if not o.startswith("torch")
+             for t in names if t.startswith("torch")]
+    pairs += [("ours", o) for o in names if o != "ours" and not o.startswith("torch")]
+    ratios = {f"{a}/{b}": {"speed": summary[a]["median_s"] / summary[b]["median_s"],
+                           "rss": summary[b]["peak_rss_gb"] / summary[a]["peak_rss_gb"]}
+              for a, b in pairs}
     result = {
         "target_size": list(args.target_size), "source_size": list(args.source_size),
         "encoder": args.encoder, "iters": args.iters, "repeats": args.repeats, "conv": args.conv,
@@ -422,7 +425,7 @@ def compare_table(result):
         lines.append(f"| {name} | {s['median_s']:.3f} | "
                      f"{', '.join(f'{v:.3f}' for v in s['medians_s'])} | {s['peak_rss_gb']:.2f} | "
                      f"{compile_s} |")
-    lines += ["", "| ratio | speed-up (torch s / ours s) | memory (ours RSS / torch RSS) |",
+    lines += ["", "| A/B | speed-up of B (A s/frame / B s/frame) | memory (B peak RSS / A peak RSS) |",
               "|---|---:|---:|"]
     for name, r in result["ratios"].items():
         lines.append(f"| {name} | {r['speed']:.2f}x | {r['rss']:.2f}x |")
