@@ -25,7 +25,9 @@ EXAMPLES = {
                  "--set pretrain.steps=1000 --out runs/pretrained_more"),
     "adapt": ("codeps-jax adapt --config configs/synthetic_tiny.yaml --checkpoint runs/pretrained "
               "--out runs/adapt\n  codeps-jax adapt --config configs/synthetic_tiny.yaml --checkpoint "
-              "runs/pretrained --out runs/mycam --stream frames/ --intrinsics 718,718,607,185"),
+              "runs/pretrained --out runs/mycam --stream frames/ --intrinsics 718,718,607,185\n  "
+              "codeps-jax adapt --config configs/synthetic_tiny.yaml --checkpoint runs/pretrained "
+              "--out runs/half --schedule adaptive:0.5"),
     "evaluate": "codeps-jax evaluate --config configs/synthetic_tiny.yaml --checkpoint runs/adapt/adapted --out runs/eval",
     "predict": "codeps-jax predict --checkpoint runs/pretrained --image frame.png --next-image frame2.png --out runs/pred",
     "convert": "codeps-jax convert cityscapes_pretrain.pth runs/official",
@@ -58,6 +60,26 @@ def _intrinsics(text: str) -> tuple[float, float, float, float]:
     if not all(math.isfinite(v) for v in vals) or vals[0] <= 0 or vals[1] <= 0:
         raise argparse.ArgumentTypeError(f"invalid intrinsics {text!r}: fx, fy must be > 0, all finite")
     return vals  # type: ignore[return-value]
+
+
+def _schedule(text: str) -> tuple[str, ...]:
+    """"every:4" / "budget:0.5" / "adaptive:0.25" / "every_frame" -> config overrides."""
+    kind, _, value = text.partition(":")
+    try:
+        if kind == "every_frame" and not value:
+            return ("adapt.schedule.kind=every_frame",)
+        if kind == "every":
+            k = int(value)
+            if k >= 1:
+                return ("adapt.schedule.kind=every", f"adapt.schedule.every={k}")
+        elif kind in ("budget", "adaptive"):
+            f = float(value)
+            if 0.0 < f <= 1.0:
+                return (f"adapt.schedule.kind={kind}", f"adapt.schedule.budget={f!r}")
+    except ValueError:
+        pass
+    raise argparse.ArgumentTypeError(
+        f"expected every_frame, every:K (K >= 1), budget:F or adaptive:F (0 < F <= 1), got {text!r}")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -123,6 +145,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--intrinsics", type=_intrinsics, default=None,
                    help="FX,FY,CX,CY in pixels of the original stream images")
     p.add_argument("--method", default=None, help="name in metrics.json (default: config 'method')")
+    p.add_argument("--schedule", type=_schedule, default=None, metavar="SPEC",
+                   help="which frames get an update: every_frame (default), every:K, budget:F "
+                        "(a fraction F of the frames) or adaptive:F (F of the frames, the most "
+                        "novel to the target buffer); every frame is predicted")
+    p.add_argument("--asynchronous", action="store_true",
+                   help="predict every frame at once and update in a worker thread beside it")
+    p.add_argument("--fps", type=float, default=None,
+                   help="with --asynchronous: frames arrive at this rate (default: as fast as "
+                        "they are predicted)")
 
     p = add("evaluate", "Evaluate a checkpoint (frozen) on the target stream and the source val split.")
     config_args(p)
@@ -201,6 +232,11 @@ def cmd_pretrain(args) -> int:
 def cmd_adapt(args) -> int:
     from codeps_jax import online, report
 
+    if args.fps is not None and not args.asynchronous:
+        raise UserError("--fps goes with --asynchronous")
+    args.overrides = [*args.overrides, *(args.schedule or ()),
+                      *(["adapt.asynchronous=true"] if args.asynchronous else []),
+                      *([f"adapt.fps={args.fps!r}"] if args.fps is not None else [])]
     config = _load_config(args)
     if args.stream is not None:
         if args.intrinsics is None and config.target.intrinsics is None:

@@ -188,6 +188,29 @@ class MotionGateConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class ScheduleConfig:
+    """Which online frames get an update; every frame is predicted, scored (protocol 1) and
+    offered to the target buffer whatever the schedule.
+
+    kind: "every_frame" (the paper: one update per frame), "every" (frames 0, k, 2k, ... of each
+    stage, k = `every`), "budget" (a fraction `budget` of the frames, evenly spread) or
+    "adaptive" (the same fraction, spent on the frames most novel to the target buffer: one minus
+    the largest cosine similarity of the frame's pooled features to the stored ones, the quantity
+    the buffer's admission compares with its threshold).
+    """
+
+    kind: str = "every_frame"
+    every: int = 2
+    budget: float = 0.5
+    # adaptive: a frame is novel when its novelty reaches the (1 - budget) quantile of the last
+    # `window` frames' novelties; an update is spent on it while credit (+budget per frame, -1
+    # per update) is at least 1, and credit reaching `max_credit` spends one on the next frame
+    # whatever its novelty, so that the fraction of updated frames stays near `budget`.
+    window: int = 32
+    max_credit: float = 3.0
+
+
+@dataclasses.dataclass(frozen=True)
 class AdaptConfig:
     updates: bool = True  # false: "only source" (the pretrained model, never updated)
     lr: float = 1e-4
@@ -206,6 +229,14 @@ class AdaptConfig:
     checkpoint_every: int = 50
     keep_checkpoints: int = 2
     log_every: int = 10
+    schedule: ScheduleConfig = ScheduleConfig()
+    # true: the main thread predicts every frame with the newest published parameters while a
+    # worker thread updates on the newest frame it can take (not reproducible: what is updated
+    # depends on the timing); frames arrive at `fps` per second (None: as fast as they are
+    # predicted); the worker's queue holds `queue_size` frames, the oldest giving way.
+    asynchronous: bool = False
+    fps: float | None = None
+    queue_size: int = 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -282,6 +313,14 @@ class Config:
              0 <= self.adapt.batch.mixed <= self.adapt.batch.source_replay),
             ("losses.semantic_loss.top_k", 0.0 < self.losses.semantic_loss.top_k <= 1.0),
             ("adapt.checkpoint_every", self.adapt.checkpoint_every >= 1),
+            ("adapt.schedule.kind",
+             self.adapt.schedule.kind in ("every_frame", "every", "budget", "adaptive")),
+            ("adapt.schedule.every", self.adapt.schedule.every >= 1),
+            ("adapt.schedule.budget", 0.0 < self.adapt.schedule.budget <= 1.0),
+            ("adapt.schedule.window", self.adapt.schedule.window >= 1),
+            ("adapt.schedule.max_credit", self.adapt.schedule.max_credit >= 1.0),
+            ("adapt.fps", self.adapt.fps is None or self.adapt.fps > 0),
+            ("adapt.queue_size", self.adapt.queue_size >= 1),
             ("pretrain.batch_size", self.pretrain.batch_size >= 1),
             ("pretrain.loss_weights.depth_supervised",
              self.pretrain.loss_weights.depth_supervised >= 0),
@@ -295,6 +334,16 @@ class Config:
         for key, ok in checks:
             if not ok:
                 raise ConfigError(f"config key {key!r} has an invalid value: {_get(self, key)!r}")
+        if (self.adapt.schedule.kind == "adaptive"
+                and self.replay_buffer.target_sampling != "diversity"):
+            raise ConfigError("config key 'adapt.schedule.kind' is 'adaptive', which scores "
+                              "frames by the target buffer's diversity features; it needs "
+                              "replay_buffer.target_sampling 'diversity', not "
+                              f"{self.replay_buffer.target_sampling!r}")
+        if self.adapt.asynchronous and self.adapt.schedule.kind != "every_frame":
+            raise ConfigError("config key 'adapt.schedule.kind' must be 'every_frame' with "
+                              "adapt.asynchronous: the worker updates on every frame it can take, "
+                              f"got {self.adapt.schedule.kind!r}")
         for module in self.adapt.ema.modules:
             if module not in TrainableConfig.__dataclass_fields__:
                 raise ConfigError(f"config key 'adapt.ema.modules' names unknown module {module!r}")

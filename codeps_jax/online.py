@@ -1,5 +1,10 @@
 """The online loop: stream -> protocol-1 metrics -> one adaptation step -> buffers -> checkpoints.
 
+By default every frame gets one update (the paper), whose pre-update EMA prediction protocol 1
+scores. `adapt.schedule` updates only some frames (the others are scored on one jitted prediction
+of the current EMA model); `adapt.asynchronous` predicts every frame on the main thread while a
+worker thread updates (asynchronous.py).
+
 Then protocol 2 (the frozen adapted model on the last 30 % of the stream) and protocol 3 (the
 adapted model on the source validation split). The host-side work it drives lives beside it,
 nowhere in the jitted core: frames in feed.py, buffers and batches in batches.py, the protocols'
@@ -8,10 +13,14 @@ metrics in evaluation.py, files in report.py.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import functools
 import json
 import logging
 import signal
+import statistics
+import threading
 import time
 from pathlib import Path
 from typing import Any, Callable, NamedTuple
@@ -22,7 +31,7 @@ import numpy as np
 import optax
 from tqdm import tqdm
 
-from codeps_jax import report, steps
+from codeps_jax import asynchronous, report, steps
 from codeps_jax.batches import assemble_batch, build_source_buffer, make_target_buffer, target_item
 from codeps_jax.buffers import SourceBuffer, TargetBuffer
 from codeps_jax.checkpoint import architecture_of, save_model
@@ -33,6 +42,7 @@ from codeps_jax.evaluation import ProtocolMetrics, evaluate, exclude_ids, make_p
 from codeps_jax.feed import Resized, check_size, checked_sample, first_hw, open_data
 from codeps_jax.models.codeps import CoDEPSNet
 from codeps_jax.run_state import latest_run, load_run, save_run
+from codeps_jax.schedule import UpdateSchedule, novelty
 from codeps_jax.state import TrainState, create_train_state, make_optimizer
 
 log = logging.getLogger("codeps_jax")
@@ -85,6 +95,9 @@ class _Run:
       curve, skipped, finished: per-frame points, skipped frames' reasons, finished stages' results.
       stage_index, position: where the run is: stage and frames consumed within it.
       ckpt_root, n_frames, offsets: checkpoint folder, frames of all stages, global frame tags.
+      schedule: which frames get an update (None without updates); clock: the asynchronous
+        mode's time; frame_predict: the jitted prediction of an online frame (with its pose).
+      timing: seconds of this process's predictions and updates, the asynchronous mode's lags.
     """
 
     config: Config
@@ -108,6 +121,11 @@ class _Run:
     finished: list = dataclasses.field(default_factory=list)
     stage_index: int = 0
     position: int = 0
+    schedule: UpdateSchedule | None = None
+    clock: Any = None
+    frame_predict: Callable | None = None
+    timing: dict = dataclasses.field(default_factory=lambda: {
+        "prediction_s": [], "update_s": [], "lag_s": [], "displaced": 0})
 
 
 def _stages(config: Config) -> tuple[StageConfig, ...]:
@@ -119,7 +137,8 @@ def _stages(config: Config) -> tuple[StageConfig, ...]:
 
 def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, resume: bool = False,
           max_frames: int | None = None, stream: str | None = None, method: str | None = None,
-          source=None, source_val=None, target=None, show_progress: bool = True) -> dict:
+          source=None, source_val=None, target=None, show_progress: bool = True,
+          clock: asynchronous.Clock | None = None) -> dict:
     """Runs the online adaptation (or "only source" with adapt.updates=false) and protocols 1-3.
 
     With `stages`, the domains are visited in order (S -> T1 -> T2); the train state and both
@@ -127,7 +146,12 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
     holds "stages" (per-stage protocols 1 and 2), its top-level protocols being the last stage's.
     Writes metrics.json, curve.jsonl, table.md, a TensorBoard log and pictures into `out_dir`, and
     checkpoints of the whole online state every `adapt.checkpoint_every` frames (and on SIGTERM /
-    SIGINT). Returns the metrics object.
+    SIGINT). Returns the metrics object. `clock` times the asynchronous mode's arrivals
+    (default: the wall clock).
+
+    The timings (prediction and update medians, the asynchronous mode's lags) go to timing.json,
+    never to metrics.json, which stays a deterministic function of the run in the synchronous
+    modes; metrics.json gains `updates` and `update_fraction` with any schedule but the default.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -137,6 +161,7 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
     streams = _open_streams(config, stages, target, stream, max_frames)
     run = _start_run(config, net, variables, method or config.method, stages, streams, source,
                      out_dir / "checkpoints")
+    run.clock = clock or asynchronous.RealClock()
     if resume:
         _restore(run)
     with _CaughtSignals() as signals:
@@ -146,6 +171,9 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
                 _adapt_stage(run, tb, signals, show_progress)
         except _Stop:
             log.warning("stopped by signal %s; resume with --resume", signals.received)
+            if config.adapt.asynchronous:  # a live camera stops this way: the results so far
+                report.write_metrics(out_dir / "metrics.json", _interrupted_metrics(run))
+                _write_timing(out_dir, run)
             raise UserError(f"interrupted; checkpoint saved in {run.ckpt_root} "
                             f"(continue with --resume)") from None
     metrics = _run_metrics(run, _protocol_3(run, source_val))
@@ -183,7 +211,7 @@ def _start_run(config: Config, net: CoDEPSNet, variables: dict, method: str,
     state = create_train_state(variables, tx=tx, trainable=config.adapt.trainable.modules(),
                                key=jax.random.PRNGKey(config.seed),
                                motion_window=config.adapt.motion_gate.window)
-    source_buffer = target_buffer = None
+    source_buffer = target_buffer = schedule = None
     if config.adapt.updates:
         if config.adapt.batch.source_replay:
             source = source if source is not None else open_data(config.source, config.cache_dir)
@@ -192,6 +220,7 @@ def _start_run(config: Config, net: CoDEPSNet, variables: dict, method: str,
             source_buffer = build_source_buffer(config, source, hw_s)
         target_buffer = make_target_buffer(config, hw_buffer,
                                            int(_feature_dim(net, variables, hw_buffer)))
+        schedule = UpdateSchedule(config.adapt.schedule)
     exclude = exclude_ids(config)
     new_metrics = lambda: ProtocolMetrics(exclude, config.eval.min_depth, config.eval.max_depth,
                                           panoptic_gt=panoptic_ground_truth(config))
@@ -199,7 +228,8 @@ def _start_run(config: Config, net: CoDEPSNet, variables: dict, method: str,
                 predict_fn=predict_fn, initial=initial, tx=tx, state=state,
                 source_buffer=source_buffer, target_buffer=target_buffer, new_metrics=new_metrics,
                 p1=new_metrics(), ckpt_root=ckpt_root, n_frames=sum(t.frames for t in streams),
-                offsets=np.cumsum([0] + [t.adapt_frames for t in streams]))  # global frame tags
+                offsets=np.cumsum([0] + [t.adapt_frames for t in streams]),  # global frame tags
+                schedule=schedule, frame_predict=make_frame_predict(net, config))
 
 
 def _restore(run: _Run) -> None:
@@ -219,11 +249,22 @@ def _restore(run: _Run) -> None:
         run.source_buffer.load_state_dict(host["source_buffer"])
     if run.target_buffer is not None:
         run.target_buffer.load_state_dict(host["target_buffer"])
+    if run.schedule is not None and "schedule" in host:
+        run.schedule.load_state_dict(host["schedule"])
     log.info("resumed from %s at stage %d, frame %d", path, run.stage_index, run.position)
 
 
-def _checkpoint(run: _Run, stage: int, frame: int, tag: int) -> None:
-    """Saves the whole online state as at `frame` of `stage` (checkpoint number `tag`)."""
+def _checkpoint(run: _Run, stage: int, frame: int, tag: int, lock: threading.Lock | None = None,
+                state: TrainState | None = None) -> None:
+    """Saves the whole online state as at `frame` of `stage` (checkpoint number `tag`); the
+    asynchronous mode passes the published `state` and the `lock` of the buffers."""
+    with lock if lock is not None else contextlib.nullcontext():
+        host = _host_state(run, stage, frame)
+    save_run(run.ckpt_root, tag, run.state if state is None else state, host,
+             keep=run.config.adapt.keep_checkpoints)
+
+
+def _host_state(run: _Run, stage: int, frame: int) -> dict:
     host = {"method": run.method, "n_frames": run.n_frames, "stage": stage, "position": frame,
             "p1": run.p1.state_dict(), "curve": run.curve, "skipped": run.skipped,
             "finished": run.finished}
@@ -231,7 +272,35 @@ def _checkpoint(run: _Run, stage: int, frame: int, tag: int) -> None:
         host["source_buffer"] = run.source_buffer.state_dict()
     if run.target_buffer is not None:
         host["target_buffer"] = run.target_buffer.state_dict()
-    save_run(run.ckpt_root, tag, run.state, host, keep=run.config.adapt.keep_checkpoints)
+    if run.schedule is not None:
+        host["schedule"] = run.schedule.state_dict()
+    return host
+
+
+def make_update_step(net: CoDEPSNet, tx: optax.GradientTransformation, adapt, losses, post, *,
+                     donate: bool = True) -> Callable:
+    """The jitted adaptation step. `donate=False` where another thread may still read the state
+    it replaces (the asynchronous mode's predictions): a donated state's buffers are gone."""
+    if donate:
+        return steps.make_adapt_step(net, tx, adapt, losses, post)
+    return jax.jit(functools.partial(steps.adapt_step, net=net, tx=tx, adapt=adapt, loss=losses,
+                                     post=post))
+
+
+def make_frame_predict(net: CoDEPSNet, config: Config) -> Callable:
+    """The jitted prediction of one online frame `(params, stats, triplet uint8 [3, H, W, 3])`:
+    `steps.predict` of frame t (depth, semantics, panoptic, pooled features, batch of 1) and
+    `pose_prev` [1, 4, 4], the camera motion t -> t-1 (eval-mode pose network)."""
+    def predict_frame(params, stats, triplet):
+        out = steps.predict(net, params, stats, triplet[1:2], config.eval)
+        frames = steps.to_float(triplet)
+        pose = lambda tree: {k: tree[k] for k in ("pose_encoder", "pose_head")}
+        (to_prev, _), _ = net.poses(pose(params), pose(stats), frames[0:1], frames[1:2],
+                                    frames[1:2], train=False)
+        out["pose_prev"] = to_prev
+        return out
+
+    return jax.jit(predict_frame)
 
 
 def _adapt_stage(run: _Run, tb: report.TensorBoardLogger, signals: _CaughtSignals,
@@ -243,30 +312,18 @@ def _adapt_stage(run: _Run, tb: report.TensorBoardLogger, signals: _CaughtSignal
     stage = run.stages[run.stage_index]
     stage_adapt = dataclasses.replace(
         config.adapt, ema=dataclasses.replace(config.adapt.ema, alpha=stage.ema_alpha))
-    step_fn = (steps.make_adapt_step(run.net, run.tx, stage_adapt, config.losses, config.eval)
+    asynchronous_updates = config.adapt.updates and config.adapt.asynchronous
+    step_fn = (make_update_step(run.net, run.tx, stage_adapt, config.losses, config.eval,
+                                donate=not asynchronous_updates)
                if config.adapt.updates else None)
     bar = tqdm(total=n_adapt, initial=run.position, desc=f"{method}: adapt"
                + (f" (stage {run.stage_index + 1}/{n_stages})" if n_stages > 1 else ""),
                dynamic_ncols=True, disable=not show_progress)
-    t0, done_here = time.perf_counter(), 0
     try:
-        while run.position < n_adapt:
-            i = run.position
-            run.position += 1
-            tag = int(run.offsets[run.stage_index]) + run.position
-            out = _online_frame(run, step_fn, stage, i)
-            if out is None:  # a bad frame, skipped
-                bar.update(1)
-                continue
-            done_here += 1
-            _record_frame(run, out, i, tag, tb, bar, done_here, t0)
-            bar.update(1)
-            # one save per frame: a signal at a scheduled frame reuses that checkpoint
-            if (run.position % config.adapt.checkpoint_every == 0 or run.position == n_adapt
-                    or signals.received is not None):
-                _checkpoint(run, run.stage_index, run.position, tag)
-            if signals.received is not None:
-                raise _Stop()
+        if asynchronous_updates:
+            _asynchronous_frames(run, step_fn, stage, tb, signals, bar)
+        else:
+            _synchronous_frames(run, step_fn, stage, tb, signals, bar)
     finally:
         bar.close()
     # Protocol 2 of this stage: the frozen adapted (EMA) model on the rest of its stream.
@@ -281,23 +338,70 @@ def _adapt_stage(run: _Run, tb: report.TensorBoardLogger, signals: _CaughtSignal
         _checkpoint(run, run.stage_index, 0, int(run.offsets[run.stage_index]))
 
 
-def _online_frame(run: _Run, step_fn: Callable | None, stage: StageConfig, i: int) -> dict | None:
-    """Frame `i` of the current stage: one adaptation step (or the frozen model's prediction),
-    the target buffer's admission, protocol 1. Returns the step's host outputs; None when the
-    frame cannot be used (recorded in `run.skipped`)."""
+def _synchronous_frames(run: _Run, step_fn: Callable | None, stage: StageConfig,
+                        tb: report.TensorBoardLogger, signals: _CaughtSignals, bar) -> None:
+    """The stage's adapted frames from `run.position` on, each predicted, scored, offered to the
+    target buffer and (as the schedule says) updated on, one after the other."""
+    config, n_adapt = run.config, run.streams[run.stage_index].adapt_frames
+    t0, done_here = time.perf_counter(), 0
+    while run.position < n_adapt:
+        i = run.position
+        run.position += 1
+        tag = int(run.offsets[run.stage_index]) + run.position
+        sample = _read_frame(run, i)
+        if sample is None:  # a bad frame, skipped
+            bar.update(1)
+            continue
+        out, updated = _online_frame(run, step_fn, stage, sample, i)
+        done_here += 1
+        _record_frame(run, out, i, tag, tb, bar, done_here, t0, updated=updated)
+        bar.update(1)
+        # one save per frame: a signal at a scheduled frame reuses that checkpoint
+        if (run.position % config.adapt.checkpoint_every == 0 or run.position == n_adapt
+                or signals.received is not None):
+            _checkpoint(run, run.stage_index, run.position, tag)
+        if signals.received is not None:
+            raise _Stop()
+
+
+def _read_frame(run: _Run, i: int):
+    """Frame `i` of the current stage at its feed size; None (recorded in `run.skipped`) when it
+    cannot be used."""
     ds, hw_t = run.streams[run.stage_index].dataset, run.streams[run.stage_index].hw
     try:
-        sample = checked_sample(resize_sample(ds[i], hw_t), i)
+        return checked_sample(resize_sample(ds[i], hw_t), i)
     except BadFrameError as e:
         log.warning("skipping frame %d: %s", i, e)
         run.skipped.append(str(e))
         return None
+
+
+def _online_frame(run: _Run, step_fn: Callable | None, stage: StageConfig, sample, i: int
+                  ) -> tuple[dict, bool]:
+    """Frame `i` of the current stage: one adaptation step (or the frozen model's prediction),
+    the target buffer's admission, protocol 1. Returns the host outputs (the step's, or the
+    prediction's on a frame the schedule does not update) and whether an update ran.
+
+    On an updated frame protocol 1 scores the step's own prediction: the EMA model before the
+    update, the quantity the jitted prediction computes, without a second encoder pass.
+    """
+    updated = False
     if run.config.adapt.updates:
-        batch = assemble_batch(sample, run.target_buffer, run.source_buffer, run.config)
-        run.state, out = step_fn(run.state, batch)
-        out = jax.device_get(out)
-        if not out["accepted"]:
-            log.warning("frame %d: non-finite loss or gradient, update rejected", i)
+        schedule, pred, signal = run.schedule, None, None
+        if schedule.needs_signal:  # the novelty needs the frame's features before deciding
+            pred = _predict_frame(run, run.state, sample)
+            signal = novelty(pred["features"], run.target_buffer.features)
+        if schedule.decide(i, signal):
+            batch = assemble_batch(sample, run.target_buffer, run.source_buffer, run.config)
+            t = time.perf_counter()
+            run.state, out = step_fn(run.state, batch)
+            out = jax.device_get(out)
+            run.timing["update_s"].append(time.perf_counter() - t)
+            updated = True
+            if not out["accepted"]:
+                log.warning("frame %d: non-finite loss or gradient, update rejected", i)
+        else:
+            out = pred if pred is not None else _predict_frame(run, run.state, sample)
         item = target_item(sample, run.streams[0].hw, run.config)  # at the first stage's size
         run.target_buffer.maybe_add(item, out["features"], domain=sample.domain
                                     or stage.target.domain or "target")
@@ -306,20 +410,111 @@ def _online_frame(run: _Run, step_fn: Callable | None, stage: StageConfig, i: in
                                             sample.frames[1][None]))
         out = {k: v[0] for k, v in out.items()}
     run.p1.update(out, sample)
-    return out
+    return out, updated
 
 
-def _record_frame(run: _Run, out: dict, i: int, tag: int, tb: report.TensorBoardLogger, bar,
-                  done_here: int, t0: float) -> None:
-    """The frame's point on the curve (running protocol-1 metrics, the loss) and its logs (the
-    progress bar shows the frames per second of the `done_here` frames since `t0`)."""
+def _predict_frame(run: _Run, state: TrainState, sample) -> dict:
+    """The jitted prediction of the online frame by `state`'s EMA model, on the host, timed."""
+    t = time.perf_counter()
+    out = jax.device_get(run.frame_predict(state.ema_params, state.batch_stats, sample.frames))
+    run.timing["prediction_s"].append(time.perf_counter() - t)
+    return {k: v[0] for k, v in out.items()}
+
+
+def _asynchronous_frames(run: _Run, step_fn: Callable, stage: StageConfig,
+                         tb: report.TensorBoardLogger, signals: _CaughtSignals, bar) -> None:
+    """The stage's adapted frames from `run.position` on, as they arrive (`adapt.fps` on
+    `run.clock`): the main thread predicts each with the newest published parameters, scores it
+    and offers it to the target buffer and to the update worker, which updates on the newest
+    frame it can take. The buffers are touched under one lock (the worker samples them)."""
+    config, n_adapt = run.config, run.streams[run.stage_index].adapt_frames
+    lock = threading.Lock()
+    domain = stage.target.domain or "target"
+
+    def update(state, sample):  # the worker thread
+        with lock:
+            batch = assemble_batch(sample, run.target_buffer, run.source_buffer, config)
+        t = time.perf_counter()
+        state, out = step_fn(state, batch)
+        out = jax.device_get({k: out[k] for k in ("loss", "accepted", "gated")})
+        return state, dict(out, seconds=time.perf_counter() - t)
+
+    worker = asynchronous.UpdateWorker(update, run.state, queue_size=config.adapt.queue_size)
+    arrivals = asynchronous.Arrivals(config.adapt.fps, run.clock)
+    first, t0, done_here = run.position, time.perf_counter(), 0
+    frames_before, updates_before = run.schedule.frames, run.schedule.updates
+
+    def count() -> None:  # the schedule's counters, as checkpoints and metrics report them
+        run.schedule.frames = frames_before + done_here
+        run.schedule.updates = updates_before + worker.published()[0]
+
+    worker.start()
+    try:
+        while run.position < n_adapt:
+            i = run.position
+            run.timing["lag_s"].append(arrivals.wait(i - first))
+            run.position += 1
+            tag = int(run.offsets[run.stage_index]) + run.position
+            sample = _read_frame(run, i)
+            if sample is not None:
+                version, state = worker.published()
+                out = _predict_frame(run, state, sample)
+                run.p1.update(out, sample)
+                item = target_item(sample, run.streams[0].hw, config)
+                with lock:
+                    run.target_buffer.maybe_add(item, out["features"],
+                                                domain=sample.domain or domain)
+                if not worker.offer(sample):
+                    run.timing["displaced"] += 1
+                done_here += 1
+                run.curve.append(_point(run, i, updates=version))
+                if i % config.adapt.log_every == 0:
+                    fps = done_here / max(time.perf_counter() - t0, 1e-9)
+                    bar.set_postfix(fps=f"{fps:.2f}", updates=version,
+                                    buf=len(run.target_buffer))
+            bar.update(1)
+            if (run.position % config.adapt.checkpoint_every == 0 or run.position == n_adapt
+                    or signals.received is not None):
+                if signals.received is not None or run.position == n_adapt:
+                    worker.stop()  # the running update finishes and is published
+                _, state = worker.published()
+                count()
+                _checkpoint(run, run.stage_index, run.position, tag, lock=lock, state=state)
+            if signals.received is not None:
+                raise _Stop()
+    finally:
+        worker.stop()
+        _, run.state = worker.published()
+        count()
+        run.timing["update_s"].extend(info["seconds"] for info in worker.infos)
+        for n, info in enumerate(worker.infos):
+            if not info["accepted"]:
+                log.warning("update %d: non-finite loss or gradient, update rejected", n)
+            elif n % config.adapt.log_every == 0:
+                tb.scalars(int(run.offsets[run.stage_index]) + n, {"loss": float(info["loss"])})
+
+
+def _point(run: _Run, i: int, **extra) -> dict:
     point = {"frame": i, **{k: run.p1.result().get(k) for k in ("miou", "pq", "abs_rel")}}
     if len(run.stages) > 1:
         point["stage"] = run.stage_index
+    point.update(extra)
+    return point
+
+
+def _record_frame(run: _Run, out: dict, i: int, tag: int, tb: report.TensorBoardLogger, bar,
+                  done_here: int, t0: float, *, updated: bool = True) -> None:
+    """The frame's point on the curve (running protocol-1 metrics, the loss) and its logs (the
+    progress bar shows the frames per second of the `done_here` frames since `t0`). With a
+    schedule other than every frame the point says whether the frame was `updated`."""
+    point = _point(run, i)
     if run.config.adapt.updates:
-        point.update(loss=float(out["loss"]), gated=bool(out["gated"]),
-                     buffer=len(run.target_buffer))
-        if i % run.config.adapt.log_every == 0:
+        if not run.schedule.is_default:
+            point["updated"] = updated
+        if updated:
+            point.update(loss=float(out["loss"]), gated=bool(out["gated"]))
+        point["buffer"] = len(run.target_buffer)
+        if updated and i % run.config.adapt.log_every == 0:
             tb.scalars(tag, {k: float(out[k]) for k in
                              ("loss", "photometric", "ce_source", "ce_mix")})
             fps = done_here / max(time.perf_counter() - t0, 1e-9)
@@ -357,7 +552,52 @@ def _run_metrics(run: _Run, p3: dict | None) -> dict:
         metrics["target_buffer_domains"] = target_buffer.domain_counts()
     if len(run.stages) > 1:
         metrics["stages"] = run.finished
+    metrics.update(_update_counts(run))
     return metrics
+
+
+def _update_counts(run: _Run) -> dict:
+    """`updates` and `update_fraction` (of the usable adapted frames) of a run whose schedule is
+    not the default one update per frame; nothing otherwise, so that the default metrics.json
+    stays what it was."""
+    schedule = run.schedule
+    if schedule is None or (schedule.is_default and not run.config.adapt.asynchronous):
+        return {}
+    return {"updates": schedule.updates,
+            "update_fraction": schedule.updates / schedule.frames if schedule.frames else None}
+
+
+def _interrupted_metrics(run: _Run) -> dict:
+    """What an interrupted run has measured: protocol 1 of the current stage so far."""
+    return {"method": run.method, "frames": run.n_frames, "interrupted": True,
+            "stage": run.stage_index, "position": run.position,
+            "skipped_frames": len(run.skipped), "protocol_1": run.p1.result(),
+            "protocol_2": None, "protocol_3": None, **_update_counts(run)}
+
+
+def _median_ms(seconds: list) -> float | None:
+    return 1000.0 * statistics.median(seconds) if seconds else None
+
+
+def timing_summary(run: _Run) -> dict:
+    """This process's timings (a resumed run times only its own frames): medians of the
+    separate predictions and of the updates in milliseconds, their counts, and in the
+    asynchronous mode how late the main thread took frames and how many the worker missed."""
+    t = run.timing
+    out = {"method": run.method, "schedule": run.config.adapt.schedule.kind,
+           "asynchronous": run.config.adapt.asynchronous, "fps": run.config.adapt.fps,
+           "prediction_ms": _median_ms(t["prediction_s"]), "predictions": len(t["prediction_s"]),
+           "update_ms": _median_ms(t["update_s"]), "updates_timed": len(t["update_s"]),
+           "device": str(jax.devices()[0].device_kind)}
+    if run.config.adapt.asynchronous:
+        lags = t["lag_s"]
+        out.update(lag_ms_median=_median_ms(lags), lag_ms_max=1000.0 * max(lags) if lags else None,
+                   late_frames=sum(1 for v in lags if v > 0), displaced_frames=t["displaced"])
+    return out
+
+
+def _write_timing(out_dir: Path, run: _Run) -> None:
+    report.write_metrics(out_dir / "timing.json", timing_summary(run))
 
 
 def _write_outputs(out_dir: Path, run: _Run, metrics: dict, tb: report.TensorBoardLogger) -> None:
@@ -370,6 +610,7 @@ def _write_outputs(out_dir: Path, run: _Run, metrics: dict, tb: report.TensorBoa
                               if metrics[p] and metrics[p].get(k) is not None})
     tb.close()
     report.write_report(out_dir, {run.method: metrics}, {run.method: run.curve}, metrics=metrics)
+    _write_timing(out_dir, run)
     with open(out_dir / "curve.jsonl", "w") as f:
         for point in run.curve:
             f.write(json.dumps(point) + "\n")

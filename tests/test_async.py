@@ -1,0 +1,246 @@
+"""The update schedules and the asynchronous mode of the online loop, driven with fake cheap
+predict/step functions (the threading and bookkeeping are what is tested, not the network), and
+one slow end-to-end run of each with the real tiny network."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from codeps_jax import online
+from codeps_jax.asynchronous import Arrivals, ManualClock, UpdateWorker
+from codeps_jax.config import load_config
+from codeps_jax.data.sample import Sample
+from codeps_jax.errors import UserError
+from codeps_jax.run_state import latest_run, load_run
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY = ROOT / "configs" / "synthetic_tiny.yaml"
+H, W, N = 32, 64, 12
+
+
+class FakeStream:
+    """N labelled frames whose frame t is constant grey level 10 * i (distinct features)."""
+
+    def __init__(self, n=N, seed=0):
+        rng = np.random.default_rng(seed)
+        self.samples = [Sample(frames=np.full((3, H, W, 3), 10 * i, np.uint8) + rng.integers(
+                                   0, 5, (3, H, W, 3), dtype=np.uint8),
+                               intrinsics=(50.0, 50.0, W / 2, H / 2),
+                               semantic=rng.integers(0, 3, (H, W)).astype(np.uint8),
+                               instance=np.zeros((H, W), np.int32),
+                               depth=rng.uniform(1, 20, (H, W)).astype(np.float32),
+                               name=f"f{i}", domain="target")
+                        for i in range(n)]
+
+    def __len__(self):
+        return len(self.samples)
+
+    def __getitem__(self, i):
+        return self.samples[i]
+
+
+def _versions(tree) -> set[float]:
+    return {float(v) for leaf in jax.tree.leaves(tree) for v in np.unique(np.asarray(leaf))}
+
+
+class Fakes:
+    """Fake predict and step: the step sets every EMA parameter and batch statistic to its own
+    update count; the online predict checks that all of them carry one count (no torn state),
+    records which frame it saw with which count, and its features tell frames apart."""
+
+    def __init__(self, signal_at: int | None = None, block_first_update: bool = False):
+        self.seen: list[tuple[int, float]] = []     # (grey level // 10, parameter version)
+        self.stepped: list[int] = []
+        self.signal_at = signal_at
+        self.block = threading.Event() if block_first_update else None
+        self.threads: set[str] = set()
+
+    def outputs(self, frame_t, v):
+        level = float(np.mean(np.asarray(frame_t)))
+        feature = np.zeros((1, 512), np.float32)
+        feature[0, int(level // 10) % 512] = 1.0
+        feature[0, 511] = 0.3
+        return {"depth": np.ones((1, H, W), np.float32) * (1 + v),
+                "semantic": np.zeros((1, H, W), np.uint8),
+                "panoptic": np.zeros((1, H, W), np.int32), "features": feature}
+
+    def frame_predict(self, net, config):
+        def predict(params, stats, triplet):
+            versions = _versions(params) | _versions(stats)
+            assert len(versions) == 1 or self.seen == [] or len(self.seen) == 0, versions
+            v = versions.pop() if len(versions) == 1 else 0.0
+            self.threads.add(threading.current_thread().name)
+            frame = int(round(float(np.mean(np.asarray(triplet[1]))) // 10))
+            self.seen.append((frame, v))
+            if self.block is not None and frame == N_ADAPT - 1:
+                self.block.set()
+            if self.signal_at is not None and frame == self.signal_at:
+                os.kill(os.getpid(), signal.SIGTERM)
+            out = self.outputs(triplet[1], v)
+            out["pose_prev"] = np.eye(4, dtype=np.float32)[None]
+            return out
+        return predict
+
+    def predict(self, net, config):
+        return lambda params, stats, images: self.outputs(images[0], 0.0)
+
+    def update_step(self, net, tx, adapt, losses, post, *, donate=True):
+        @jax.jit
+        def relabel(state):
+            v = (state.step + 1).astype(jnp.float32)
+            full = lambda x: jnp.full_like(x, v)
+            return state.replace(step=state.step + 1, ema_params=jax.tree.map(full, state.ema_params),
+                                 batch_stats=jax.tree.map(full, state.batch_stats))
+
+        def step(state, batch):
+            if self.block is not None and not self.stepped:
+                assert self.block.wait(60)
+            self.stepped.append(int(round(float(np.mean(batch["online"][1])) // 10)))
+            v = float(state.step)  # the EMA model before this update
+            out = dict(self.outputs(batch["online"][1], v), loss=np.float32(0.5),
+                       photometric=np.float32(0.1), ce_source=np.float32(0.0),
+                       ce_mix=np.float32(0.0), accepted=np.bool_(True), gated=np.bool_(False))
+            out = {k: v[0] if k in ("depth", "semantic", "panoptic", "features") else v
+                   for k, v in out.items()}
+            return relabel(state), out
+        return step
+
+
+MODULES = ("encoder", "pose_encoder", "depth_head", "pose_head", "semantic_head", "instance_head")
+
+
+@pytest.fixture(scope="module")
+def model():
+    """The tiny config's network object (its architecture is saved with the adapted model) and
+    variables of a few numbers per module: the fakes never run the network, and the train state
+    stays small enough to checkpoint in milliseconds."""
+    from codeps_jax.pretrain import build_net
+    tree = lambda: {m: {"w": jnp.zeros((2, 3)), "b": jnp.zeros(3)} for m in MODULES}
+    return build_net(load_config(TINY)), {"params": tree(), "batch_stats": tree()}
+
+
+def _config(*overrides):
+    return load_config(TINY, ["adapt.batch.source_replay=0", "adapt.batch.mixed=0",
+                              "source_val.kind=null", "adapt.checkpoint_every=4",
+                              "adapt.adapt_fraction=0.75", "target.width=64", *overrides])
+
+
+def _adapt(model, out, fakes, monkeypatch, *overrides, resume=False, clock=None):
+    monkeypatch.setattr(online, "make_frame_predict", fakes.frame_predict)
+    monkeypatch.setattr(online, "make_predict", fakes.predict)
+    monkeypatch.setattr(online, "make_update_step", fakes.update_step)
+    monkeypatch.setattr(online, "_feature_dim", lambda net, variables, hw: 512)
+    monkeypatch.setattr(online, "save_model", lambda *a, **k: None)  # checks the real layout
+    net, variables = model
+    return online.adapt(_config(*overrides), net, variables, out, target=FakeStream(),
+                        resume=resume, show_progress=False, clock=clock)
+
+
+N_ADAPT = 9  # round(0.75 * 12)
+
+
+def test_every_k_updates_every_kth_frame_and_predicts_the_others(model, tmp_path, monkeypatch):
+    fakes = Fakes()
+    m = _adapt(model, tmp_path, fakes, monkeypatch, "adapt.schedule.kind=every",
+               "adapt.schedule.every=3")
+    assert fakes.stepped == [0, 3, 6]
+    # every other adapted frame got the jitted prediction, with the parameters after the
+    # updates so far (updates on frames 0, 3, 6: versions 1, 1, 2, 2, 3, 3)
+    assert fakes.seen == [(1, 1.0), (2, 1.0), (4, 2.0), (5, 2.0), (7, 3.0), (8, 3.0)]
+    assert m["protocol_1"]["frames"] == N_ADAPT
+    assert m["updates"] == 3 and m["update_fraction"] == pytest.approx(3 / N_ADAPT)
+    curve = [json.loads(line) for line in (tmp_path / "curve.jsonl").read_text().splitlines()]
+    assert [p["updated"] for p in curve] == [i % 3 == 0 for i in range(N_ADAPT)]
+    assert all(("loss" in p) == p["updated"] for p in curve)
+    timing = json.loads((tmp_path / "timing.json").read_text())
+    assert timing["predictions"] == 6 and timing["updates_timed"] == 3
+    assert timing["prediction_ms"] > 0 and timing["update_ms"] > 0
+
+
+def test_the_default_schedule_adds_nothing_to_metrics_and_curve(model, tmp_path, monkeypatch):
+    fakes = Fakes()
+    m = _adapt(model, tmp_path, fakes, monkeypatch)
+    assert fakes.stepped == list(range(N_ADAPT)) and fakes.seen == []  # the step's prediction
+    assert "updates" not in m and "update_fraction" not in m
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert "updates" not in metrics
+    curve = [json.loads(line) for line in (tmp_path / "curve.jsonl").read_text().splitlines()]
+    assert all(list(p) == ["frame", "miou", "pq", "abs_rel", "loss", "gated", "buffer"]
+               for p in curve)
+    assert json.loads((tmp_path / "timing.json").read_text())["prediction_ms"] is None
+
+
+def test_adaptive_resumed_after_sigterm_equals_uninterrupted(model, tmp_path, monkeypatch):
+    over = ("adapt.schedule.kind=adaptive", "adapt.schedule.budget=0.5")
+    straight = Fakes()
+    _adapt(model, tmp_path / "a", straight, monkeypatch, *over)
+    with pytest.raises(UserError, match="interrupted"):
+        _adapt(model, tmp_path / "b", Fakes(signal_at=5), monkeypatch, *over)
+    assert latest_run(tmp_path / "b" / "checkpoints").name == "frame_000006"
+    assert not (tmp_path / "b" / "metrics.json").exists()  # synchronous: as before
+    resumed = Fakes()
+    _adapt(model, tmp_path / "b", resumed, monkeypatch, *over, resume=True)
+    assert [f for f, _ in resumed.seen] == list(range(6, N_ADAPT))
+    for name in ("metrics.json", "curve.jsonl"):
+        assert (tmp_path / "a" / name).read_text() == (tmp_path / "b" / name).read_text(), name
+    m = json.loads((tmp_path / "a" / "metrics.json").read_text())
+    assert 0 < m["updates"] < N_ADAPT
+
+
+def test_asynchronous_predicts_every_frame_once_in_order(model, tmp_path, monkeypatch):
+    fakes = Fakes(block_first_update=True)  # the first update lasts until the last frame
+    clock = ManualClock()
+    m = _adapt(model, tmp_path, fakes, monkeypatch, "adapt.asynchronous=true", "adapt.fps=10",
+               clock=clock)
+    assert [f for f, _ in fakes.seen] == list(range(N_ADAPT))
+    assert fakes.threads == {threading.main_thread().name}
+    versions = [v for _, v in fakes.seen]
+    assert versions == sorted(versions) and versions[-1] <= 1.0  # nothing before update 1 ends
+    assert clock.now() == pytest.approx((N_ADAPT - 1) / 10)  # arrivals at 10 frames/s, no sleep
+    assert m["protocol_1"]["frames"] == N_ADAPT
+    assert m["updates"] == len(fakes.stepped) and 1 <= m["updates"] <= 2
+    assert m["update_fraction"] == pytest.approx(m["updates"] / N_ADAPT)
+    timing = json.loads((tmp_path / "timing.json").read_text())
+    assert timing["predictions"] == N_ADAPT and timing["asynchronous"]
+    # frames offered while the worker was busy gave way to newer ones, unseen
+    assert timing["displaced_frames"] >= N_ADAPT - 3
+    restored, host = load_run(latest_run(tmp_path / "checkpoints"),
+                              online._start_run  # noqa: the abstract state is any same-shaped state
+                              and jax.tree.map(np.asarray, _state_template(model)))
+    assert int(restored.step) == m["updates"] and host["schedule"]["updates"] == m["updates"]
+
+
+def _state_template(model):
+    from codeps_jax.state import create_train_state, make_optimizer
+    net, variables = model
+    config = _config()
+    return create_train_state(variables, tx=make_optimizer(1e-4),
+                              trainable=config.adapt.trainable.modules(),
+                              key=jax.random.PRNGKey(0), motion_window=10)
+
+
+def test_asynchronous_sigterm_writes_checkpoint_and_metrics_then_resumes(model, tmp_path,
+                                                                          monkeypatch):
+    over = ("adapt.asynchronous=true",)
+    with pytest.raises(UserError, match="interrupted"):
+        _adapt(model, tmp_path, Fakes(signal_at=4), monkeypatch, *over, clock=ManualClock())
+    assert latest_run(tmp_path / "checkpoints").name == "frame_000005"
+    partial = json.loads((tmp_path / "metrics.json").read_text())
+    assert partial["interrupted"] and partial["position"] == 5
+    assert partial["protocol_1"]["frames"] == 5
+    resumed = Fakes()
+    m = _adapt(model, tmp_path, resumed, monkeypatch, *over, resume=True, clock=ManualClock())
+    assert [f for f, _ in resumed.seen] == list(range(5, N_ADAPT))
+    assert m["protocol_1"]["frames"] == N_ADAPT and "interrupted" not in m
+    assert m["updates"] >= partial["updates"]
