@@ -35,7 +35,7 @@ from codeps_jax import asynchronous, report, steps
 from codeps_jax.batches import assemble_batch, build_source_buffer, make_target_buffer, target_item
 from codeps_jax.buffers import SourceBuffer, TargetBuffer
 from codeps_jax.checkpoint import architecture_of, save_model
-from codeps_jax.config import Config, StageConfig
+from codeps_jax.config import AdaptConfig, Config, EvalConfig, LossesConfig, StageConfig
 from codeps_jax.data.sample import resize_sample
 from codeps_jax.errors import BadFrameError, CheckpointError, UserError
 from codeps_jax.evaluation import ProtocolMetrics, evaluate, exclude_ids, make_predict, panoptic_ground_truth
@@ -277,8 +277,8 @@ def _host_state(run: _Run, stage: int, frame: int) -> dict:
     return host
 
 
-def make_update_step(net: CoDEPSNet, tx: optax.GradientTransformation, adapt, losses, post, *,
-                     donate: bool = True) -> Callable:
+def make_update_step(net: CoDEPSNet, tx: optax.GradientTransformation, adapt: AdaptConfig,
+                     losses: LossesConfig, post: EvalConfig, *, donate: bool = True) -> Callable:
     """The jitted adaptation step. `donate=False` where another thread may still read the state
     it replaces (the asynchronous mode's predictions): a donated state's buffers are gone."""
     if donate:

@@ -244,3 +244,24 @@ def test_asynchronous_sigterm_writes_checkpoint_and_metrics_then_resumes(model, 
     assert [f for f, _ in resumed.seen] == list(range(5, N_ADAPT))
     assert m["protocol_1"]["frames"] == N_ADAPT and "interrupted" not in m
     assert m["updates"] >= partial["updates"]
+
+
+@pytest.mark.slow
+def test_asynchronous_cli_run_with_the_real_tiny_network(untrained_checkpoint, tmp_path):
+    """The real jitted predict and (non-donating) step on two threads, through the CLI."""
+    out = tmp_path / "out"
+    proc = subprocess.run(
+        [sys.executable, "-m", "codeps_jax.cli", "adapt", "--config", str(TINY), "--set",
+         f"cache_dir={tmp_path / 'cache'}", "--set", "source_val.kind=null", "--checkpoint",
+         str(untrained_checkpoint), "--out", str(out), "--max-frames", "8", "--asynchronous",
+         "--fps", "4"], capture_output=True, text=True, timeout=1500)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    m = json.loads((out / "metrics.json").read_text())
+    timing = json.loads((out / "timing.json").read_text())
+    n_adapt = round(0.7 * 8)
+    assert m["protocol_1"]["frames"] == n_adapt == timing["predictions"]
+    assert 0 <= m["updates"] <= n_adapt and m["update_fraction"] == m["updates"] / n_adapt
+    assert timing["prediction_ms"] > 0
+    curve = [json.loads(line) for line in (out / "curve.jsonl").read_text().splitlines()]
+    assert [p["frame"] for p in curve] == list(range(n_adapt))
+    assert [p["updates"] for p in curve] == sorted(p["updates"] for p in curve)

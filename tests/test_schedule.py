@@ -4,6 +4,7 @@ their checkpointed state."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -119,3 +120,11 @@ def test_config_and_cli_check_the_schedule():
     for bad in ("every:0", "budget:2", "adaptive", "often"):
         with pytest.raises(SystemExit):
             parser.parse_args(base + ["--schedule", bad])
+
+
+def test_fps_without_asynchronous_is_a_user_error(tmp_path, capsys):
+    from codeps_jax.cli import main
+    config = str(Path(__file__).resolve().parents[1] / "configs" / "synthetic_tiny.yaml")
+    code = main(["adapt", "--config", config, "--checkpoint",
+                 str(tmp_path / "none"), "--out", str(tmp_path / "o"), "--fps", "5"])
+    assert code == 2 and "--fps goes with --asynchronous" in capsys.readouterr().err

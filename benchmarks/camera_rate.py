@@ -1,0 +1,136 @@
+"""Can the model keep up with the camera: prediction frames/s beside update frames/s.
+
+A prediction is what every online frame gets in the scheduled and asynchronous modes: the jitted
+EMA-model inference of the online frame (depth, semantics, instances, panoptic fusion, pooled
+features, the pose to the previous frame), host transfer included. An update is one adaptation
+step as benchmarks/adapt_step.py times it (1 online + 2 target-replay + 2 source-replay triplets
+and 2 mixed images, the batch assembled from the buffers). The adaptive schedule's signal is the
+novelty of a frame against a full target buffer (host numpy). Warm-up (compile) is excluded and
+reported separately.
+
+  python benchmarks/camera_rate.py --encoder 101 --target-size 96,352 --source-size 128,256 \\
+      --json benchmarks/results/camera_rate_cpu.json                  # the release's CPU sizes
+  python benchmarks/camera_rate.py --encoder 101 --target-size 384,1408 --source-size 512,1024 \\
+      --json benchmarks/results/camera_rate_paper.json                # the paper's sizes
+  python benchmarks/camera_rate.py --encoder 18 --target-size 32,64 --source-size 32,64
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+
+import jax
+import numpy as np
+
+from adapt_step import commit, parse_hw, peak_rss_gb, write_json
+
+from codeps_jax import steps
+from codeps_jax.batches import assemble_batch, make_target_buffer, source_spec
+from codeps_jax.buffers import SourceBuffer
+from codeps_jax.classes import NUM_CLASSES
+from codeps_jax.config import Config
+from codeps_jax.data.sample import Sample
+from codeps_jax.models.codeps import CoDEPSNet
+from codeps_jax.online import make_frame_predict
+from codeps_jax.schedule import novelty
+from codeps_jax.state import create_train_state, make_optimizer
+
+
+def _medians(fn, iters: int) -> tuple[float, float, list[float]]:
+    """(first call s, median s, all timed s) of `fn()` (which blocks until its result is ready)."""
+    t = time.perf_counter()
+    fn()
+    first = time.perf_counter() - t
+    times = []
+    for _ in range(iters):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return first, statistics.median(times), times
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--target-size", type=parse_hw, default=(96, 352))
+    ap.add_argument("--source-size", type=parse_hw, default=(128, 256))
+    ap.add_argument("--encoder", type=int, default=101)
+    ap.add_argument("--iters", type=int, default=5, help="timed calls after warm-up (>= 3)")
+    ap.add_argument("--buffer", type=int, default=300, help="target buffer size for the signal")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    (ht, wt), (hs, ws) = args.target_size, args.source_size
+    iters = max(3, args.iters)
+    rng = np.random.default_rng(0)
+    net = CoDEPSNet(encoder_depth=args.encoder, pose_encoder_depth=18)
+    variables = net.init(jax.random.PRNGKey(0), (hs, ws))
+    config = Config()
+    tx = make_optimizer(1e-4)
+    state = create_train_state(variables, tx=tx, trainable=config.adapt.trainable.modules(),
+                               key=jax.random.PRNGKey(1))
+
+    def frame(i):
+        return Sample(frames=rng.integers(0, 256, (3, ht, wt, 3), dtype=np.uint8),
+                      intrinsics=(0.39 * wt, 0.39 * wt, wt / 2, ht / 2), name=str(i))
+
+    # prediction: what a frame without an update costs
+    predict = make_frame_predict(net, config)
+    online = frame(0)
+    pred_first, pred_s, _ = _medians(lambda: jax.device_get(
+        predict(state.ema_params, state.batch_stats, online.frames)), iters)
+    feature_dim = int(jax.device_get(predict(state.ema_params, state.batch_stats,
+                                             online.frames))["features"].shape[-1])
+
+    # the adaptive schedule's signal against a full target buffer
+    target = make_target_buffer(config, (ht, wt), feature_dim)
+    stored = rng.normal(size=(args.buffer, feature_dim))
+    stored /= np.linalg.norm(stored, axis=1, keepdims=True)
+    probe = rng.normal(size=feature_dim)
+    _, signal_s, _ = _medians(lambda: novelty(probe, stored), max(iters, 20))
+
+    # update: one adaptation step, the batch assembled from the buffers
+    source = SourceBuffer(source_spec((hs, ws)), 8, seed=0)
+    for _ in range(8):
+        source.add({"frames": rng.integers(0, 256, (3, hs, ws, 3), dtype=np.uint8),
+                    "intrinsics": np.array([1.1 * ws, 1.1 * ws, ws / 2, hs / 2], np.float32),
+                    "semantic": rng.integers(0, NUM_CLASSES, (hs, ws)).astype(np.uint8),
+                    "semantic_weights": np.ones((hs, ws), np.float32)})
+    for i in range(2):
+        s = frame(100 + i)
+        target.maybe_add({"frames": s.frames, "intrinsics": np.asarray(s.intrinsics, np.float32)},
+                         rng.normal(size=feature_dim))
+    step = steps.make_adapt_step(net, tx, config.adapt, config.losses, config.eval)
+    holder = {"state": state}
+
+    def update():
+        batch = assemble_batch(frame(1), target, source, config)
+        holder["state"], out = step(holder["state"], batch)
+        jax.device_get(out)
+
+    upd_first, upd_s, _ = _medians(update, iters)
+    result = {
+        "target_size": [ht, wt], "source_size": [hs, ws], "encoder": args.encoder,
+        "device": str(jax.devices()[0].device_kind),
+        "platform": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
+        "jax": jax.__version__, "commit": commit(), "iters": iters,
+        "prediction_ms": 1000 * pred_s, "prediction_fps": 1.0 / pred_s,
+        "prediction_compile_s": pred_first,
+        "update_ms": 1000 * upd_s, "update_fps": 1.0 / upd_s, "update_compile_s": upd_first,
+        # the adaptive schedule needs the frame's features before it decides, so on an updated
+        # frame the prediction is extra work: this plus signal_over_update is its overhead
+        "prediction_over_update": pred_s / upd_s,
+        "signal_ms": 1000 * signal_s, "signal_buffer": args.buffer, "feature_dim": feature_dim,
+        "signal_over_update": signal_s / upd_s,
+        "peak_rss_gb": peak_rss_gb(),
+    }
+    print(json.dumps(result, indent=1), flush=True)
+    write_json(args.json, result)
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,59 @@
+"""The camera-rate benchmark and the update-fraction study run at tiny sizes and write what they
+promise (no timing is asserted)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = dict(os.environ,
+           PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
+
+
+def _run(args, tmp_path, name):
+    proc = subprocess.run([sys.executable, *map(str, args)], cwd=ROOT, env=ENV,
+                          capture_output=True, text=True, timeout=1800)
+    assert proc.returncode == 0, f"{name} exited with {proc.returncode}:\n{proc.stderr[-4000:]}"
+    return proc
+
+
+def test_camera_rate_benchmark_writes_its_keys(tmp_path):
+    path = tmp_path / "camera_rate.json"
+    _run([ROOT / "benchmarks" / "camera_rate.py", "--encoder", "18", "--target-size", "32,64",
+          "--source-size", "32,64", "--iters", "3", "--buffer", "20", "--json", path],
+         tmp_path, "camera_rate.py")
+    r = json.loads(path.read_text())
+    assert r["target_size"] == [32, 64] and r["encoder"] == 18 and r["feature_dim"] == 512
+    for key in ("prediction_ms", "prediction_fps", "update_ms", "update_fps", "signal_ms",
+                "prediction_over_update", "signal_over_update", "peak_rss_gb"):
+        assert isinstance(r[key], float) and math.isfinite(r[key]) and r[key] > 0, key
+    assert r["prediction_fps"] == pytest.approx(1000 / r["prediction_ms"])
+
+
+def test_study_writes_table_plot_and_results(tmp_path, untrained_checkpoint):
+    out = tmp_path / "study"
+    _run([ROOT / "experiments" / "camera_rate_study.py", "--out", out, "--config",
+          ROOT / "configs" / "synthetic_tiny.yaml", "--checkpoint", untrained_checkpoint,
+          "--cache", tmp_path / "cache", "--max-frames", 6, "--streams", "demo",
+          "--runs", "only_source,every_frame,every_2,adaptive_50"], tmp_path, "study")
+    results = json.loads((out / "results.json").read_text())
+    runs = results["streams"]["demo"]
+    assert list(runs) == ["only_source", "every_frame", "every_2", "adaptive_50"]
+    n_adapt = round(0.7 * 6)
+    assert runs["every_2"]["update_fraction"] == pytest.approx(2 / n_adapt)
+    assert runs["every_frame"]["update_fraction"] == 1.0
+    assert 0 < runs["adaptive_50"]["update_fraction"] <= 1.0
+    for r in runs.values():
+        assert r["protocol_1"]["frames"] == n_adapt
+    table = (out / "table.md").read_text()
+    assert "| every_2 | 50 % |" in table and "adaptive_50" in table
+    assert (out / "accuracy_vs_updates.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
