@@ -579,15 +579,24 @@ def _median_ms(seconds: list) -> float | None:
     return 1000.0 * statistics.median(seconds) if seconds else None
 
 
+def _warm_median_ms(seconds: list) -> float | None:
+    """The median without the first call, which compiles (or loads the compiled program)."""
+    return _median_ms(seconds[1:] if len(seconds) > 1 else seconds)
+
+
 def timing_summary(run: _Run) -> dict:
     """This process's timings (a resumed run times only its own frames): medians of the
-    separate predictions and of the updates in milliseconds, their counts, and in the
-    asynchronous mode how late the main thread took frames and how many the worker missed."""
+    separate predictions and of the updates in milliseconds (the first call of each, which
+    compiles, left out and given as `*_first_ms`), their counts, and in the asynchronous mode
+    how late the main thread took frames and how many the worker missed."""
     t = run.timing
+    first = lambda seconds: 1000.0 * seconds[0] if seconds else None
     out = {"method": run.method, "schedule": run.config.adapt.schedule.kind,
            "asynchronous": run.config.adapt.asynchronous, "fps": run.config.adapt.fps,
-           "prediction_ms": _median_ms(t["prediction_s"]), "predictions": len(t["prediction_s"]),
-           "update_ms": _median_ms(t["update_s"]), "updates_timed": len(t["update_s"]),
+           "prediction_ms": _warm_median_ms(t["prediction_s"]),
+           "prediction_first_ms": first(t["prediction_s"]), "predictions": len(t["prediction_s"]),
+           "update_ms": _warm_median_ms(t["update_s"]), "update_first_ms": first(t["update_s"]),
+           "updates_timed": len(t["update_s"]),
            "device": str(jax.devices()[0].device_kind)}
     if run.config.adapt.asynchronous:
         lags = t["lag_s"]

@@ -25,6 +25,8 @@ import sys
 import time
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 from matplotlib.figure import Figure
 
 from codeps_jax import online
@@ -73,7 +75,9 @@ def run_study(out: Path, config_path: str | None, overrides: list[str], streams:
             name = _method_name(run)
             cfg = method_config(config, name, run_overrides)
             t = time.perf_counter()
-            metrics = online.adapt(cfg, net, variables, out / stream / run, method=name,
+            # a copy per run: the donating step consumes the buffers of the variables it got
+            fresh = jax.tree.map(jnp.copy, variables)
+            metrics = online.adapt(cfg, net, fresh, out / stream / run, method=name,
                                    max_frames=max_frames)
             timing = json.loads((out / stream / run / "timing.json").read_text())
             frames = metrics["protocol_1"]["frames"]
@@ -108,8 +112,8 @@ def retained_gain(runs: dict, run: str, protocol: str, key: str, higher: bool) -
         got = runs[run][protocol][key]
     except (KeyError, TypeError):
         return None
-    if None in (src, full, got) or full == src:
-        return None
+    if None in (src, full, got) or (full > src) != higher or full == src:
+        return None  # the full method has no gain to keep
     return (got - src) / (full - src)
 
 
@@ -130,7 +134,8 @@ def write_table(out: Path, results: dict) -> str:
                          + " | ".join(cells)
                          + f" | {_fmt(t.get('prediction_ms'), 1)} | {_fmt(t.get('update_ms'), 1)} |")
         lines += ["", "Share of the full method's gain over only source that a run keeps "
-                      "(1.00 = all of it; negative: worse than only source):", "",
+                      "(1.00 = all of it; negative: worse than only source; – where the full "
+                      "method is no better than only source):", "",
                   "| run | P1 mIoU | P2 mIoU | P1 AbsRel | P2 AbsRel |", "|---|---:|---:|---:|---:|"]
         for run in runs:
             if run in ("only_source", "every_frame"):
