@@ -72,7 +72,9 @@ def current_rss_gb() -> float | None:
 
 
 def device_peak_gb() -> float | None:
-    stats = jax.devices()[0].memory_stats() or {}
+    # this process's own device: in a multi-process run jax.devices()[0] is process 0's, whose
+    # memory another process cannot query
+    stats = jax.local_devices()[0].memory_stats() or {}
     peak = stats.get("peak_bytes_in_use")
     return None if peak is None else peak / 1024 ** 3
 
