@@ -134,6 +134,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--init-pose-encoder", default=None, metavar="PTH",
                    help="the same for the pose encoder (conv1 repeated over both frames, halved)")
     p.add_argument("--out", required=True)
+    p.add_argument("--resume", action="store_true",
+                   help="continue from the newest checkpoint under OUT/checkpoints (written every "
+                        "pretrain.checkpoint_every steps and at the end of each phase); the "
+                        "config may differ only in pretrain.steps, the logging / checkpoint "
+                        "intervals and the number of processes")
     d = p.add_argument_group("multi-process data parallelism (config section 'distributed')")
     d.add_argument("--distributed", action="store_true",
                    help="one of several processes (jax.distributed): the global batch is split "
@@ -246,6 +251,9 @@ def cmd_pretrain(args) -> int:
             logging.getLogger("codeps_jax").setLevel(logging.WARNING)
     from codeps_jax.pretrain import build_net, initial_variables, pretrain
 
+    if args.resume and (args.init or args.init_encoder or args.init_pose_encoder):
+        raise UserError("--resume continues the weights of OUT/checkpoints; it takes no --init, "
+                        "--init-encoder or --init-pose-encoder")
     variables = None if args.init is None else _load_checkpoint(args.init, config)[1]
     if args.init_encoder or args.init_pose_encoder:
         from codeps_jax.convert import with_torchvision_encoders
@@ -254,7 +262,7 @@ def cmd_pretrain(args) -> int:
             variables if variables is not None else initial_variables(config), build_net(config),
             encoder=args.init_encoder, pose_encoder=args.init_pose_encoder)
     out = _writable(args.out)
-    pretrain(config, out, variables=variables)
+    pretrain(config, out, variables=variables, resume=args.resume)
     import jax
 
     if jax.process_index() == 0:

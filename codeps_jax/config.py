@@ -116,6 +116,9 @@ class PretrainConfig:
     color_jitter: ColorJitterConfig = ColorJitterConfig()
     flip: bool = True
     log_every: int = 50
+    # A resumable checkpoint (`pretrain --resume`) under OUT/checkpoints every this many steps and
+    # at the end of each phase; 0: at the end of each phase only.
+    checkpoint_every: int = 500
 
 
 @dataclasses.dataclass(frozen=True)
@@ -330,6 +333,7 @@ class Config:
             ("adapt.fps", self.adapt.fps is None or self.adapt.fps > 0),
             ("adapt.queue_size", self.adapt.queue_size >= 1),
             ("pretrain.batch_size", self.pretrain.batch_size >= 1),
+            ("pretrain.checkpoint_every", self.pretrain.checkpoint_every >= 0),
             ("pretrain.loss_weights.depth_supervised",
              self.pretrain.loss_weights.depth_supervised >= 0),
             ("pretrain.loss_weights.pose_supervised",

@@ -67,18 +67,21 @@ def local_batch_size(batch_size: int, process_count: int | None = None) -> int:
 
 
 def source_positions(rng: np.random.Generator, size: int, local_batch: int,
-                     process_index: int = 0, process_count: int = 1) -> Iterator[int]:
+                     process_index: int = 0, process_count: int = 1,
+                     start: int = 0) -> Iterator[int]:
     """The dataset indices this process loads, in order, forever.
 
     The stream is a fresh `rng.permutation(size)` per epoch (every process draws the same ones);
     its positions go to the processes in runs of `local_batch`, round robin, so that without
     skipped frames the global batch t is positions [t * B, (t + 1) * B) of the stream in process
     order, the batch one process alone loads (B = local_batch * process_count). With one process
-    this is the stream itself.
+    this is the stream itself. `start` global positions are passed over first (a resumed run:
+    the same permutations are drawn, so the stream continues where it stopped).
     """
     position = 0
     while True:
         for i in rng.permutation(size):
-            if (position // local_batch) % process_count == process_index:
+            if (position >= start
+                    and (position - start) // local_batch % process_count == process_index):
                 yield int(i)
             position += 1

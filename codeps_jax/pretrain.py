@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
 import json
 import logging
 import time
@@ -15,11 +17,12 @@ from tqdm import tqdm
 from codeps_jax import distributed, steps
 from codeps_jax.batches import panoptic_targets
 from codeps_jax.checkpoint import architecture_of, check_variables, save_model
-from codeps_jax.config import Config, dump_config
-from codeps_jax.errors import BadFrameError, UserError
+from codeps_jax.config import Config, dump_config, to_dict
+from codeps_jax.errors import BadFrameError, CheckpointError, UserError
 from codeps_jax.feed import check_size, open_data
 from codeps_jax.models.codeps import CoDEPSNet
 from codeps_jax.data.sample import resize_sample
+from codeps_jax.run_state import latest_run, load_run, save_run
 from codeps_jax.state import create_train_state, make_optimizer
 
 log = logging.getLogger("codeps_jax")
@@ -75,8 +78,41 @@ def stack(examples: list[dict]) -> dict[str, np.ndarray]:
     return {k: np.stack([e[k] for e in examples]) for k in examples[0]}
 
 
+def _resume_key(config: Config) -> dict:
+    """What a resumed run's config must share with the checkpoint's: all but the step count,
+    the logging / checkpoint intervals and the process layout."""
+    pretrain = dataclasses.replace(config.pretrain, steps=0, log_every=1, checkpoint_every=0)
+    key = to_dict(dataclasses.replace(config, pretrain=pretrain))
+    key.pop("distributed")
+    return json.loads(json.dumps(key))  # as the JSON host state holds it
+
+
+def _stream_start(config: Config, resumed: dict | None) -> tuple[int, int]:
+    """(global stream position, positions of this process's part to pass over) that continue a
+    resumed stream: `resumed` holds the checkpoint's start and each of its processes' count of
+    drawn positions (skipped frames included). With the same number of processes the stream goes
+    on exactly; with another, from the next global batch boundary after the furthest process
+    (the same position unless frames were skipped)."""
+    if resumed is None:
+        return 0, 0
+    start, consumed = resumed["start"], resumed["consumed"]
+    if len(consumed) == jax.process_count():
+        return start, consumed[jax.process_index()]
+    old_bs = config.pretrain.batch_size // len(consumed)
+    return start + max(-(-n // old_bs) for n in consumed) * config.pretrain.batch_size, 0
+
+
+def _consumed(count: int) -> list[int]:
+    """Every process's count of drawn stream positions (the same list on every process)."""
+    if jax.process_count() == 1:
+        return [count]
+    from jax.experimental import multihost_utils
+
+    return [int(n) for n in multihost_utils.process_allgather(np.asarray(count, np.int64))]
+
+
 def pretrain(config: Config, out_dir: Path, *, dataset: Any = None, variables: dict | None = None,
-             show_progress: bool = True) -> tuple[CoDEPSNet, dict]:
+             show_progress: bool = True, resume: bool = False) -> tuple[CoDEPSNet, dict]:
     """Pretrains all modules on the source set and writes a model checkpoint into `out_dir`.
 
     `variables` (e.g. a loaded checkpoint: a pretraining to continue, converted weights) replace
@@ -90,6 +126,13 @@ def pretrain(config: Config, out_dir: Path, *, dataset: Any = None, variables: d
     same config and `variables`: each loads only its rows of each global batch
     (`distributed.source_positions`), the state lives on the global mesh, and process 0 alone
     shows progress and writes the files other than the model's.
+
+    A resumable checkpoint (`run_state.save_run`: train state + step, phase, data stream position,
+    history) goes to `out_dir/checkpoints` every `pretrain.checkpoint_every` steps and at the end
+    of each phase. With `resume` the run continues from the newest one (`variables` are then
+    ignored), ending as the uninterrupted run would; its config may differ from the checkpoint's
+    only in `pretrain.steps` (not below the checkpoint's step, with the same phase at that step),
+    the logging / checkpoint intervals and the process layout, else CheckpointError.
 
     Returns (net, variables). `out_dir` then holds `model/` + `architecture.json` (loadable by
     adapt / evaluate / predict), `config.yaml` and `pretrain_log.json` (loss per logged step).
@@ -108,27 +151,39 @@ def pretrain(config: Config, out_dir: Path, *, dataset: Any = None, variables: d
     tx = make_optimizer(config.pretrain.lr)
     state = create_train_state(variables, tx=tx, trainable=tuple(variables["params"]), key=k_state)
     main = distributed.is_main_process()
-    # this process's rows of each global batch; the same indices as one process loads, when one
-    local_bs = distributed.local_batch_size(config.pretrain.batch_size)
-    indices = distributed.source_positions(np.random.default_rng(config.seed), len(dataset),
-                                           local_bs, jax.process_index(), jax.process_count())
     n_warm = warm_start_steps(config)
     # (name, first step, end, is the warm start): each phase its own step and a fresh optimizer
     phases = [p for p in (("warm start", 0, n_warm, True),
                           ("pretrain", n_warm, config.pretrain.steps, False)) if p[2] > p[1]]
-    history = []
+    ckpt_root = out_dir / "checkpoints"
+    done, resumed, history, seconds, phase_done = 0, None, [], 0.0, None
+    if resume:
+        state, done, resumed, history, seconds, phase_done = _restore(
+            ckpt_root, state, config, len(dataset), phases)
+    # this process's rows of each global batch; the same indices as one process loads, when one
+    local_bs = distributed.local_batch_size(config.pretrain.batch_size)
+    start, drawn = _stream_start(config, resumed)  # drawn: positions this process has drawn
+    indices = itertools.islice(distributed.source_positions(
+        np.random.default_rng(config.seed), len(dataset), local_bs, jax.process_index(),
+        jax.process_count(), start=start), drawn, None)
+    every = config.pretrain.checkpoint_every
     t0 = time.perf_counter()
-    bar = tqdm(total=config.pretrain.steps, desc="pretrain", dynamic_ncols=True,
+    bar = tqdm(total=config.pretrain.steps, initial=done, desc="pretrain", dynamic_ncols=True,
                disable=not (show_progress and main))
     for name, start, end, warm_start in phases:
+        if done >= end:
+            continue
         step = steps.make_pretrain_step(net, tx, config.pretrain, config.losses,
                                         warm_start=warm_start)
-        state = step.place_state(state.replace(opt_state=tx.init(state.params)))
+        if done == start or phase_done != name:  # a new phase (not one resumed mid-way)
+            state = state.replace(opt_state=tx.init(state.params))
+        state = step.place_state(state)
         bar.set_description(name)
-        for it in range(start, end):
+        for it in range(done, end):
             examples = []
             while len(examples) < local_bs:
                 i = next(indices)
+                drawn += 1
                 try:
                     examples.append(training_example(resize_sample(dataset[i], hw), config,
                                                      warm_start=warm_start))
@@ -141,8 +196,15 @@ def pretrain(config: Config, out_dir: Path, *, dataset: Any = None, variables: d
                 bar.set_postfix(loss=f"{terms['loss']:.3f}", ce=f"{terms['ce']:.3f}",
                                 pe=f"{terms['photometric']:.3f}")
             bar.update()
+            done = it + 1
+            if done == end or (every and done % every == 0):
+                host = {"config": _resume_key(config), "dataset_size": len(dataset),
+                        "step": done, "phase": name,
+                        "stream": {"start": start, "consumed": _consumed(drawn)},
+                        "history": history, "seconds": seconds + time.perf_counter() - t0}
+                save_run(ckpt_root, done, state, host)  # every process: orbax synchronises
     bar.close()
-    elapsed = time.perf_counter() - t0
+    elapsed = seconds + time.perf_counter() - t0
     variables = jax.device_get({"params": state.params, "batch_stats": state.batch_stats})
     save_model(out_dir, variables, architecture_of(net))  # every process: orbax synchronises them
     if main:
@@ -151,3 +213,29 @@ def pretrain(config: Config, out_dir: Path, *, dataset: Any = None, variables: d
             {"steps": config.pretrain.steps, "seconds": elapsed, "rejected": int(state.rejected),
              "processes": jax.process_count(), "history": history}, indent=1))
     return net, variables
+
+
+def _restore(root: Path, state: Any, config: Config, size: int, phases: list) -> tuple:
+    """(state, steps done, consumed positions, history, seconds, phase) from the newest
+    checkpoint under `root`; CheckpointError when there is none or it is another run's."""
+    path = latest_run(root)
+    if path is None:
+        raise CheckpointError(f"--resume: no pretraining checkpoint under {root}")
+    state, host = load_run(path, state)
+    if host.get("config") != _resume_key(config) or host.get("dataset_size") != size:
+        theirs, ours = host.get("config") or {}, _resume_key(config)
+        diff = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
+        raise CheckpointError(
+            f"checkpoint {path} belongs to another pretraining (differs in config sections "
+            f"{diff or ['source dataset size']}); only pretrain.steps, pretrain.log_every, "
+            "pretrain.checkpoint_every and the distributed section may change on --resume")
+    done, phase = int(host["step"]), host["phase"]
+    here = [name for name, start, end, _ in phases if start < done <= end]
+    if here[:1] != [phase]:
+        where = f"in phase {here[0]!r}" if here else "past the end"
+        raise CheckpointError(f"checkpoint {path} is after step {done} of phase {phase!r}; "
+                              f"pretrain.steps={config.pretrain.steps} puts that step {where}")
+    log.info("resumed the pretraining from %s at step %d (%s)", path, done, phase)
+    stream = {"start": int(host["stream"]["start"]),
+              "consumed": [int(n) for n in host["stream"]["consumed"]]}
+    return state, done, stream, host["history"], float(host["seconds"]), phase
