@@ -162,10 +162,10 @@ def pretrain(config: Config, out_dir: Path, *, dataset: Any = None, variables: d
             ckpt_root, state, config, len(dataset), phases)
     # this process's rows of each global batch; the same indices as one process loads, when one
     local_bs = distributed.local_batch_size(config.pretrain.batch_size)
-    start, drawn = _stream_start(config, resumed)  # drawn: positions this process has drawn
+    stream_start, drawn = _stream_start(config, resumed)  # drawn: positions this process drew
     indices = itertools.islice(distributed.source_positions(
         np.random.default_rng(config.seed), len(dataset), local_bs, jax.process_index(),
-        jax.process_count(), start=start), drawn, None)
+        jax.process_count(), start=stream_start), drawn, None)
     every = config.pretrain.checkpoint_every
     t0 = time.perf_counter()
     bar = tqdm(total=config.pretrain.steps, initial=done, desc="pretrain", dynamic_ncols=True,
@@ -200,7 +200,7 @@ def pretrain(config: Config, out_dir: Path, *, dataset: Any = None, variables: d
             if done == end or (every and done % every == 0):
                 host = {"config": _resume_key(config), "dataset_size": len(dataset),
                         "step": done, "phase": name,
-                        "stream": {"start": start, "consumed": _consumed(drawn)},
+                        "stream": {"start": stream_start, "consumed": _consumed(drawn)},
                         "history": history, "seconds": seconds + time.perf_counter() - t0}
                 save_run(ckpt_root, done, state, host)  # every process: orbax synchronises
     bar.close()

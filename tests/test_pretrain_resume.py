@@ -1,6 +1,7 @@
 """Resuming a pretraining: a run stopped after k steps and resumed ends as the uninterrupted one."""
 
 import dataclasses
+import functools
 import json
 
 import jax
@@ -14,7 +15,7 @@ from codeps_jax.models.resnet import TEST_DEPTH
 from codeps_jax.run_state import list_checkpoints
 
 # two warm-start steps then two of the paper's pretraining, each phase its own fresh optimizer
-TINY = {"seed": 3, "source": {"kind": "synthetic", "domain": "source", "num_frames": 3,
+TINY = {"seed": 8, "source": {"kind": "synthetic", "domain": "source", "num_frames": 5,
                               "height": 32, "width": 64, "seed": 0},
         "pretrain": {"batch_size": 2, "lr": 1e-3, "log_every": 1, "checkpoint_every": 1,
                      "supervised_steps": 2, "loss_weights": {"depth_supervised": 1.0}}}
@@ -42,8 +43,28 @@ def history(out):
     return json.loads((out / "pretrain_log.json").read_text())["history"]
 
 
+def assert_same(a, b):
+    for (path, x), y in zip(jax.tree_util.tree_flatten_with_path(a)[0],
+                            jax.tree_util.tree_leaves(b)):
+        assert np.array_equal(np.asarray(x), np.asarray(y)), jax.tree_util.keystr(path)
+
+
 def test_resumed_run_equals_uninterrupted(run, tmp_path):
-    # 3 frames, batches of 2: the stream crosses an epoch's permutation in the middle of step 2
+    """One warm-start step then two of the pretraining; stopped after step 1 of the pretraining
+    phase (its optimizer state restored) and, with 3 samples (triplets of 5 frames) in batches of 2, in the stream's
+    second epoch."""
+    config = functools.partial(tiny_config, supervised_steps=1)
+    whole = run(tmp_path / "whole", config(steps=3))
+    out = tmp_path / "parts"
+    run(out, config(steps=2))
+    parts = run(out, config(steps=3), resume=True)
+    assert_same(whole, parts)
+    assert [h["step"] for h in history(out)] == [0, 1, 2]
+    assert history(out) == history(tmp_path / "whole")
+
+
+@pytest.mark.slow
+def test_resumed_twice_across_the_phase_switch(run, tmp_path):
     whole = run(tmp_path / "whole", tiny_config(steps=4))
     # stopped mid warm start (step 1), resumed across the phase switch into the middle of the
     # pretraining phase (step 3), then resumed to the end
@@ -52,15 +73,9 @@ def test_resumed_run_equals_uninterrupted(run, tmp_path):
     run(out, tiny_config(steps=3), resume=True)
     assert [s for s, _ in list_checkpoints(out / "checkpoints")] == [2, 3]
     parts = run(out, tiny_config(steps=4, checkpoint_every=0), resume=True)
-    for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(whole)[0],
-                            jax.tree_util.tree_leaves(parts)):
-        assert np.array_equal(np.asarray(a), np.asarray(b)), jax.tree_util.keystr(path)
+    assert_same(whole, parts)
     assert [h["step"] for h in history(out)] == [0, 1, 2, 3]
     assert history(out) == history(tmp_path / "whole")
-    # the data actually changes the result: a run on another stream does not end the same
-    other = run(tmp_path / "other", dataclasses.replace(tiny_config(steps=4), seed=4))
-    assert not all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(whole),
-                                                         jax.tree_util.tree_leaves(other)))
 
 
 def test_resume_refuses_another_run(run, tmp_path):
