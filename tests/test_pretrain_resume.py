@@ -51,8 +51,8 @@ def assert_same(a, b):
 
 def test_resumed_run_equals_uninterrupted(run, tmp_path):
     """One warm-start step then two of the pretraining; stopped after step 1 of the pretraining
-    phase (its optimizer state restored) and, with 3 samples (triplets of 5 frames) in batches of 2, in the stream's
-    second epoch."""
+    phase (its optimizer state restored) and, with 3 samples (triplets of 5 frames) in batches
+    of 2, in the stream's second epoch."""
     config = functools.partial(tiny_config, supervised_steps=1)
     whole = run(tmp_path / "whole", config(steps=3))
     out = tmp_path / "parts"
