@@ -14,7 +14,8 @@ def _sample(rng, hw=(32, 96), k=(40.0, 40.0, 48.0, 16.0)):
     return Sample(frames=rng.integers(0, 256, (3, *hw, 3), dtype=np.uint8), intrinsics=k)
 
 
-def _source(rng, hw=(32, 64), n=3):
+def random_source(rng, hw=(32, 64), n=3):
+    """A source buffer of `n` random labelled triplets (also used by test_experiments.py)."""
     buf = SourceBuffer(source_spec(hw), n, seed=0)
     for _ in range(n):
         buf.add({"frames": rng.integers(0, 256, (3, *hw, 3), dtype=np.uint8),
@@ -28,7 +29,7 @@ def test_batch_has_fixed_shapes_and_zero_weight_slots_while_the_buffer_fills():
     rng = np.random.default_rng(0)
     config = from_dict({"replay_buffer": {"target_size": 4}})
     target = make_target_buffer(config, (32, 96), feature_dim=8)
-    source = _source(rng)
+    source = random_source(rng)
     shapes = None
     for i in range(4):
         sample = _sample(rng)
@@ -49,7 +50,7 @@ def test_one_stored_target_frame_fills_both_replay_slots():
     rng = np.random.default_rng(3)
     config = from_dict({})
     target = make_target_buffer(config, (32, 96), feature_dim=4)
-    source = _source(rng)
+    source = random_source(rng)
     empty = assemble_batch(_sample(rng), target, source, config)
     assert empty["target_valid"].tolist() == [0.0, 0.0]
     stored = _sample(rng, k=(41.0, 42.0, 47.0, 15.0))
@@ -77,7 +78,7 @@ def test_replay_frames_of_another_size_are_fitted_to_the_online_frame():
     target.maybe_add({"frames": _sample(rng).frames, "intrinsics": np.array([40, 40, 48, 16], np.float32)},
                      np.ones(4))
     sample = _sample(rng, hw=(64, 192), k=(80.0, 80.0, 96.0, 32.0))
-    batch = assemble_batch(sample, target, _source(rng), config)
+    batch = assemble_batch(sample, target, random_source(rng), config)
     assert batch["target"].shape == (2, 3, 64, 192, 3)
     np.testing.assert_allclose(batch["target_k"][0], [80, 80, 96, 32])
 

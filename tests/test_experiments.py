@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from codeps_jax.batches import assemble_batch, make_target_buffer, source_spec
-from codeps_jax.buffers import SourceBuffer
+from codeps_jax.batches import assemble_batch, make_target_buffer
 from codeps_jax.config import ConfigError, from_dict, load_config
 from codeps_jax.data.sample import Sample
 from codeps_jax.errors import UserError
+from test_batches import random_source
 
 ROOT = Path(__file__).resolve().parent.parent
 _SPEC = importlib.util.spec_from_file_location("ground_truth_mixing",
@@ -22,16 +22,6 @@ _SPEC = importlib.util.spec_from_file_location("ground_truth_mixing",
 gtm = importlib.util.module_from_spec(_SPEC)
 _SPEC.loader.exec_module(gtm)
 GT = gtm.GroundTruthMixing
-
-
-def _source(rng, hw=(32, 64), n=3):
-    buf = SourceBuffer(source_spec(hw), n, seed=0)
-    for _ in range(n):
-        buf.add({"frames": rng.integers(0, 256, (3, *hw, 3), dtype=np.uint8),
-                 "intrinsics": np.array([70, 70, 32, 16], np.float32),
-                 "semantic": rng.integers(0, 14, hw).astype(np.uint8),
-                 "semantic_weights": np.ones(hw, np.float32)})
-    return buf
 
 
 def _labelled(rng, hw=(32, 96), k=(40.0, 40.0, 48.0, 16.0)):
@@ -48,7 +38,7 @@ def test_batches_carry_the_labels_of_the_frames_the_mixes_paste():
     target = GT.make_target_buffer(config, (32, 96), feature_dim=4)
     assert "semantic" in target.spec
     first = _labelled(rng)
-    source = _source(rng)
+    source = random_source(rng)
     batch = GT.assemble_batch(first, target, source, config)  # empty buffer: the online frame twice
     labels = batch.pop("mix_target_labels")
     assert labels.shape == (2, 32, 96) and labels.dtype == np.uint8
@@ -82,7 +72,7 @@ def test_the_rest_of_the_batch_is_the_methods_with_the_same_draws():
     frames = [_labelled(rng) for _ in range(5)]
     ours, theirs = GT.make_target_buffer(config, (32, 96), 4), make_target_buffer(config, (32, 96), 4)
     assert "semantic" not in theirs.spec
-    src_a, src_b = _source(np.random.default_rng(5)), _source(np.random.default_rng(5))
+    src_a, src_b = random_source(np.random.default_rng(5)), random_source(np.random.default_rng(5))
     for i, sample in enumerate(frames):
         a = GT.assemble_batch(sample, ours, src_a, config)
         b = assemble_batch(sample, theirs, src_b, config)
