@@ -6,6 +6,7 @@ import dataclasses
 import hashlib
 import json
 import logging
+import shutil
 import time
 from importlib import resources
 from pathlib import Path
@@ -67,7 +68,11 @@ def pretrained_model(config: Config, cache: Path):
             return net, variables
         except CheckpointError as e:
             log.warning("cached model unusable (%s); pretraining again", e)
-    return pretrain(config, where)
+    net, variables = pretrain(config, where)
+    # the cache keeps the model; the resumable checkpoints of the finished pretraining (the
+    # train state with its optimizer moments, hundreds of MB) are of no further use there
+    shutil.rmtree(where / "checkpoints", ignore_errors=True)
+    return net, variables
 
 
 def run_demo(out: Path, cache: Path, *, full: bool = False, config_path: str | None = None,
