@@ -9,14 +9,18 @@ Layout under `<out>/checkpoints/` (one orbax step per checkpoint, the step is th
     _CHECKPOINT_METADATA   orbax's bookkeeping
 Orbax writes a save to `frame_000050.orbax-checkpoint-tmp*` and renames it into place once every
 item is written, so a kill or a full disk during a save leaves the previous checkpoints untouched;
-such leftovers are ignored and removed by the next save. Saves are synchronous: when `save_run`
-returns, the checkpoint is complete on disk. The newest `keep` checkpoints are kept.
+such leftovers are ignored and removed by the next save. Orbax prunes old checkpoints by deleting
+them in place, so a kill (or a reader looking) during a pruning can meet a step directory without
+its `_CHECKPOINT_METADATA`: readers skip such a directory and the next save removes it. Saves are
+synchronous: when `save_run` returns, the checkpoint is complete on disk. The newest `keep`
+checkpoints are kept.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +33,7 @@ from codeps_jax.errors import CheckpointError
 log = logging.getLogger(__name__)
 _NAMES = ocp.step.standard_name_format(step_prefix="frame", step_format_fixed_length=6)
 _ITEMS = ("state", "host", "arrays")
+_MARKER = "_CHECKPOINT_METADATA"  # orbax writes it before the rename into place
 
 
 class _NpzHandler(ocp.CheckpointHandler):
@@ -91,15 +96,34 @@ def _step_path(root: Path, step: int) -> Path:
     return root / _NAMES.build_name(step)
 
 
+def _step_dirs(root: Path) -> list[tuple[int, Path]]:
+    """Every directory under `root` named as a checkpoint step (complete or not), by step."""
+    found = []
+    for path in root.iterdir() if root.is_dir() else ():
+        try:
+            step = ocp.step.step_from_checkpoint_name(path.name)
+        except ValueError:
+            continue
+        if path.name == _NAMES.build_name(step):  # not orbax's temporary directories
+            found.append((step, path))
+    return sorted(found)
+
+
 def list_checkpoints(root: Path) -> list[tuple[int, Path]]:
-    """Complete checkpoints under `root`, oldest first, as (frame, path)."""
-    if not root.is_dir():
-        return []
-    mgr = _manager(root)
-    try:
-        return [(step, _step_path(root, step)) for step in sorted(mgr.all_steps())]
-    finally:
-        mgr.close()
+    """Complete checkpoints under `root`, oldest first, as (frame, path).
+
+    Read from the directory names and orbax's metadata marker rather than by a CheckpointManager,
+    whose constructor fails on a step directory that a pruning (of a running writer, or one
+    killed midway) is deleting."""
+    return [(step, path) for step, path in _step_dirs(root) if (path / _MARKER).is_file()]
+
+
+def _remove_incomplete(root: Path) -> None:
+    """Removes step directories without orbax's marker: what a kill during a pruning leaves."""
+    for step, path in _step_dirs(root):
+        if not (path / _MARKER).is_file():
+            log.warning("removing the incomplete checkpoint %s (an interrupted deletion)", path)
+            shutil.rmtree(path, ignore_errors=True)
 
 
 def save_run(root: Path, frame: int, train_state: Any, host_state: dict, *, keep: int = 2) -> Path:
@@ -114,6 +138,7 @@ def save_run(root: Path, frame: int, train_state: Any, host_state: dict, *, keep
     arrays: dict[str, np.ndarray] = {}
     meta = _split_arrays(host_state, arrays)
     try:
+        _remove_incomplete(root)
         mgr = _manager(root, keep, write=True)
     except OSError as e:
         raise CheckpointError(f"could not save the checkpoint {final} ({e}); "
@@ -146,15 +171,16 @@ def load_run(path: Path, abstract_train_state: Any) -> tuple[Any, dict]:
         raise CheckpointError(f"checkpoint {path} is incomplete (an interrupted save) or missing")
     target = jax.tree.map(
         lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), abstract_train_state)
-    mgr = _manager(root)
+    # the step directory alone, not a CheckpointManager over all of them (see list_checkpoints)
+    checkpointer = ocp.Checkpointer(ocp.CompositeCheckpointHandler())
     try:
-        restored = mgr.restore(step, args=ocp.args.Composite(
+        restored = checkpointer.restore(path.absolute(), args=ocp.args.Composite(
             state=ocp.args.StandardRestore(target), host=ocp.args.JsonRestore(),
             arrays=_NpzRestore()))
     except (OSError, ValueError, KeyError) as e:
         raise CheckpointError(f"checkpoint {path} cannot be read: {e}") from e
     finally:
-        mgr.close()
+        checkpointer.close()
     arrays = {k.replace("|", "/"): v for k, v in restored["arrays"].items()}
     return restored["state"], _join_arrays(restored["host"], arrays)
 

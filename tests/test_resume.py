@@ -245,6 +245,22 @@ def test_a_save_killed_before_it_was_finalized_is_ignored(tmp_path):
         load_run(tmp_path / "frame_000009", {"w": jnp.zeros(2)})
 
 
+def test_a_checkpoint_half_deleted_by_a_pruning_is_skipped_then_removed(tmp_path):
+    """Orbax prunes by deleting in place: a kill (or a look) midway meets a step directory that has
+    lost its metadata marker. Listing and loading the others work; the next save removes it."""
+    for frame in (2, 4):
+        save_run(tmp_path, frame, {"w": jnp.full(2, float(frame))}, {"position": frame}, keep=2)
+    (tmp_path / "frame_000002" / "_CHECKPOINT_METADATA").unlink()
+    shutil.rmtree(tmp_path / "frame_000002" / "host")
+    assert list_checkpoints(tmp_path) == [(4, tmp_path / "frame_000004")]
+    restored, host = load_run(latest_run(tmp_path), {"w": jnp.zeros(2)})
+    assert host == {"position": 4} and np.array_equal(restored["w"], np.full(2, 4.0, np.float32))
+    with pytest.raises(CheckpointError, match="incomplete"):
+        load_run(tmp_path / "frame_000002", {"w": jnp.zeros(2)})
+    save_run(tmp_path, 6, {"w": jnp.full(2, 6.0)}, {"position": 6}, keep=2)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["frame_000004", "frame_000006"]
+
+
 def test_checkpoints_are_pruned_and_corrupt_ones_rejected(tmp_path):
     for frame in (1, 2, 3):
         save_run(tmp_path, frame, {"w": jnp.full(2, float(frame))}, {"position": frame}, keep=2)
