@@ -246,15 +246,22 @@ def main(argv=None):
         return _run(args)
 
 
-def _run(args):
-    (ht, wt), (hs, ws) = args.target_size, args.source_size
-    rng = np.random.default_rng(0)
-    net = CoDEPSNet(encoder_depth=args.encoder, pose_encoder_depth=18)
-    variables = net.init(jax.random.PRNGKey(0), (hs, ws))
+def adapt_setup(encoder: int, source_hw: tuple[int, int]):
+    """(net, variables, config, tx, state) of the timed adaptation: the default config, the given
+    encoder with a ResNet-18 pose network, random weights (values do not change the cost)."""
+    net = CoDEPSNet(encoder_depth=encoder, pose_encoder_depth=18)
+    variables = net.init(jax.random.PRNGKey(0), source_hw)
     config = Config()
     tx = make_optimizer(1e-4)
     state = create_train_state(variables, tx=tx, trainable=config.adapt.trainable.modules(),
                                key=jax.random.PRNGKey(1))
+    return net, variables, config, tx, state
+
+
+def _run(args):
+    (ht, wt), (hs, ws) = args.target_size, args.source_size
+    rng = np.random.default_rng(0)
+    net, variables, config, tx, state = adapt_setup(args.encoder, (hs, ws))
     step = steps.make_adapt_step(net, tx, config.adapt, config.losses, config.eval)
 
     source = SourceBuffer(source_spec((hs, ws)), 8, seed=0)

@@ -27,18 +27,15 @@ import time
 import jax
 import numpy as np
 
-from adapt_step import commit, parse_hw, peak_rss_gb, write_json
+from adapt_step import adapt_setup, commit, parse_hw, peak_rss_gb, write_json
 
 from codeps_jax import steps
 from codeps_jax.batches import assemble_batch, make_target_buffer, source_spec
 from codeps_jax.buffers import SourceBuffer
 from codeps_jax.classes import NUM_CLASSES
-from codeps_jax.config import Config
 from codeps_jax.data.sample import Sample
-from codeps_jax.models.codeps import CoDEPSNet
 from codeps_jax.online import make_frame_predict
 from codeps_jax.schedule import novelty
-from codeps_jax.state import create_train_state, make_optimizer
 
 
 def _medians(fn, iters: int) -> tuple[float, float, list[float]]:
@@ -66,12 +63,7 @@ def main(argv=None):
     (ht, wt), (hs, ws) = args.target_size, args.source_size
     iters = max(3, args.iters)
     rng = np.random.default_rng(0)
-    net = CoDEPSNet(encoder_depth=args.encoder, pose_encoder_depth=18)
-    variables = net.init(jax.random.PRNGKey(0), (hs, ws))
-    config = Config()
-    tx = make_optimizer(1e-4)
-    state = create_train_state(variables, tx=tx, trainable=config.adapt.trainable.modules(),
-                               key=jax.random.PRNGKey(1))
+    net, variables, config, tx, state = adapt_setup(args.encoder, (hs, ws))
 
     def frame(i):
         return Sample(frames=rng.integers(0, 256, (3, ht, wt, 3), dtype=np.uint8),
