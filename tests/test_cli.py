@@ -234,12 +234,13 @@ def test_pretrain_init_hands_the_checkpoint_to_pretraining(tmp_path, capsys, mon
 
     calls = []
     monkeypatch.setattr(pretrain, "pretrain",
-                        lambda config, out, *, variables=None: calls.append((config, out, variables)))
+                        lambda config, out, *, variables=None, resume=False:
+                        calls.append((config, out, variables, resume)))
     code, out, err = run_main(capsys, "pretrain", "--config", TINY, "--set", "pretrain.steps=7",
                               "--init", untrained_checkpoint, "--out", tmp_path / "more")
     assert code == 0, err
-    (config, out_dir, variables), = calls
-    assert config.pretrain.steps == 7 and out_dir == tmp_path / "more"
+    (config, out_dir, variables, resume), = calls
+    assert config.pretrain.steps == 7 and out_dir == tmp_path / "more" and not resume
     _, saved = load_model(untrained_checkpoint)
     assert jax.tree.structure(variables) == jax.tree.structure(saved)
     for a, b in zip(jax.tree.leaves(variables), jax.tree.leaves(saved)):
@@ -247,6 +248,10 @@ def test_pretrain_init_hands_the_checkpoint_to_pretraining(tmp_path, capsys, mon
     calls.clear()
     assert run_main(capsys, "pretrain", "--config", TINY, "--out", tmp_path / "fresh")[0] == 0
     assert calls[0][2] is None  # without --init: pretrain's own random initialisation
+    calls.clear()
+    assert run_main(capsys, "pretrain", "--config", TINY, "--out", tmp_path / "fresh",
+                    "--resume")[0] == 0
+    assert calls[0][2] is None and calls[0][3]
 
 
 def test_help_has_examples(capsys):
