@@ -1,4 +1,4 @@
-"""Tests of codeps_jax.image_ops against skimage, a numpy transcription of torchvision, and brute force."""
+"""Tests of codeps_jax.image_ops against skimage, torchvision's own colour ops, torch and brute force."""
 
 import jax
 import numpy as np
@@ -163,71 +163,41 @@ def test_warp_to_camera_without_the_view_mask_is_the_releases_grid_sample():
 
 
 # --------------------------------------------------------------------------- colour jitter
-# A numpy transcription of torchvision.transforms.functional (tensor backend, float images),
-# channel-first as torchvision writes it.
+# torchvision's own tensor implementation of the colour ops (what the release's ColorJitter calls on
+# float tensors). `import torchvision` registers the C++ operators of a build that matches PyPI's
+# torch; beside the CPU build of torch this project pins, that import fails ("operator
+# torchvision::nms does not exist"), so the module, which needs only torch, is loaded by its path
+# from the installed distribution.
 
 
-def _tv_gray(img):
-    r, g, b = img[..., 0, :, :], img[..., 1, :, :], img[..., 2, :, :]
-    return (0.2989 * r + 0.587 * g + 0.114 * b)[..., None, :, :]
+def _torchvision_functional_tensor():
+    import importlib.metadata
+    import importlib.util
+
+    pytest.importorskip("torch")
+    try:
+        files = importlib.metadata.files("torchvision")
+    except importlib.metadata.PackageNotFoundError:
+        pytest.fail("torchvision is not installed: pip install '.[torch]'")
+    path, = (f for f in files if f.as_posix() == "torchvision/transforms/_functional_tensor.py")
+    spec = importlib.util.spec_from_file_location("torchvision_functional_tensor", path.locate())
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
-def _tv_blend(a, b, ratio):
-    return np.clip(ratio * a + (1.0 - ratio) * b, 0, 1)
+@pytest.fixture(scope="module")
+def tv_ops():
+    """torchvision's adjust_{brightness, contrast, saturation, hue} on numpy [..., 3, H, W]."""
+    import torch
+
+    F = _torchvision_functional_tensor()
+    ops = (F.adjust_brightness, F.adjust_contrast, F.adjust_saturation, F.adjust_hue)
+    return tuple(
+        (lambda op: lambda img, f: op(torch.from_numpy(np.ascontiguousarray(img)), float(f)).numpy())(op)
+        for op in ops)
 
 
-def _tv_brightness(img, f):
-    return _tv_blend(img, np.zeros_like(img), f)
-
-
-def _tv_contrast(img, f):
-    return _tv_blend(img, np.mean(_tv_gray(img), axis=(-3, -2, -1), keepdims=True), f)
-
-
-def _tv_saturation(img, f):
-    return _tv_blend(img, _tv_gray(img), f)
-
-
-def _tv_rgb2hsv(img):
-    r, g, b = img[..., 0, :, :], img[..., 1, :, :], img[..., 2, :, :]
-    maxc, minc = img.max(axis=-3), img.min(axis=-3)
-    eqc = maxc == minc
-    cr = maxc - minc
-    ones = np.ones_like(maxc)
-    s = cr / np.where(eqc, ones, maxc)
-    cr_divisor = np.where(eqc, ones, cr)
-    rc, gc, bc = (maxc - r) / cr_divisor, (maxc - g) / cr_divisor, (maxc - b) / cr_divisor
-    hr = (maxc == r) * (bc - gc)
-    hg = ((maxc == g) & (maxc != r)) * (2.0 + rc - bc)
-    hb = ((maxc != g) & (maxc != r)) * (4.0 + gc - rc)
-    h = np.fmod((hr + hg + hb) / 6.0 + 1.0, 1.0)
-    return np.stack((h, s, maxc), axis=-3)
-
-
-def _tv_hsv2rgb(img):
-    h, s, v = img[..., 0, :, :], img[..., 1, :, :], img[..., 2, :, :]
-    i = np.floor(h * 6.0)
-    f = h * 6.0 - i
-    i = i.astype(np.int32)
-    p = np.clip(v * (1.0 - s), 0.0, 1.0)
-    q = np.clip(v * (1.0 - s * f), 0.0, 1.0)
-    t = np.clip(v * (1.0 - s * (1.0 - f)), 0.0, 1.0)
-    i = i % 6
-    mask = (i[..., None, :, :] == np.arange(6).reshape(-1, 1, 1)).astype(img.dtype)
-    a1 = np.stack((v, q, p, p, t, v), axis=-3)
-    a2 = np.stack((t, v, v, q, p, p), axis=-3)
-    a3 = np.stack((p, p, t, v, v, q), axis=-3)
-    a4 = np.stack((a1, a2, a3), axis=-4)
-    return np.einsum("...ijk,...xijk->...xjk", mask, a4)
-
-
-def _tv_hue(img, f):
-    hsv = _tv_rgb2hsv(img)
-    hsv[..., 0, :, :] = (hsv[..., 0, :, :] + f) % 1.0
-    return _tv_hsv2rgb(hsv)
-
-
-_TV_OPS = (_tv_brightness, _tv_contrast, _tv_saturation, _tv_hue)
 _JAX_OPS = (image_ops.adjust_brightness, image_ops.adjust_contrast, image_ops.adjust_saturation, image_ops.adjust_hue)
 
 
@@ -248,15 +218,15 @@ def _jitter_images(rng, shape):
 
 
 @pytest.mark.parametrize("op", range(4))
-def test_adjust_ops_match_torchvision(op):
+def test_adjust_ops_match_torchvision(op, tv_ops):
     rng = np.random.default_rng(5 + op)
     img = _jitter_images(rng, (2, 5, 6, 3))
     for factor in ([0.8, 1.0, 1.3] if op < 3 else [-0.1, 0.0, 0.07, 0.5]):
-        expected = _hwc(_TV_OPS[op](_chw(img), np.float32(factor)))
+        expected = _hwc(tv_ops[op](_chw(img), factor))
         np.testing.assert_allclose(_JAX_OPS[op](img, factor), expected, atol=2e-6)
 
 
-def test_color_jitter_matches_torchvision_with_the_drawn_parameters():
+def test_color_jitter_matches_torchvision_with_the_drawn_parameters(tv_ops):
     rng = np.random.default_rng(9)
     images = _jitter_images(rng, (4, 2, 5, 6, 3))  # [B, frames, H, W, 3]
     key = jax.random.PRNGKey(7)
@@ -272,7 +242,7 @@ def test_color_jitter_matches_torchvision_with_the_drawn_parameters():
         for frame in range(2):  # torchvision applied to each frame with the sample's parameters
             x = _chw(images[b, frame]).astype(np.float32)
             for op in orders[b]:
-                x = _TV_OPS[op](x, np.float32(factors[op]))
+                x = tv_ops[op](x, factors[op])
             np.testing.assert_allclose(out[b, frame], _hwc(x), atol=1e-5)
     assert out.min() >= 0.0 and out.max() <= 1.0
 
