@@ -85,8 +85,11 @@ def test_gradients_match_xla(h, w, k, stride, depthwise, seed):
 
 
 # The test-only one-block-per-stage ResNet holds every convolution shape of ResNet-18 (each stage's
-# strided first conv, its stride-1 conv, the 1x1 projection); ResNet-18 itself runs with the slow tests.
-@pytest.mark.parametrize("depth", [TEST_DEPTH, pytest.param(18, marks=pytest.mark.slow)])
+# strided first conv, its stride-1 conv, the 1x1 projection). Both compile the whole network's
+# gradient twice (a minute of CPU each), so they run with the slow tests; the default run checks
+# every kind of convolution (dense, strided, dilated, depthwise, grouped, gradients) above.
+@pytest.mark.slow
+@pytest.mark.parametrize("depth", [TEST_DEPTH, 18])
 def test_network_outputs_and_parameter_gradients_match_xla(depth):
     """The whole CoDEPS network: same parameters, same outputs and gradients under both lowerings."""
     net = CoDEPSNet(encoder_depth=depth, pose_encoder_depth=depth)

@@ -49,6 +49,7 @@ def assert_same(a, b):
         assert np.array_equal(np.asarray(x), np.asarray(y)), jax.tree_util.keystr(path)
 
 
+@pytest.mark.slow  # compiles the warm-start and the pretraining step: minutes of CPU
 def test_resumed_run_equals_uninterrupted(run, tmp_path):
     """One warm-start step then two of the pretraining; stopped after step 1 of the pretraining
     phase (its optimizer state restored) and, with 3 samples (triplets of 5 frames) in batches
