@@ -79,7 +79,18 @@ def test_resumed_twice_across_the_phase_switch(run, tmp_path):
     assert history(out) == history(tmp_path / "whole")
 
 
-def test_resume_refuses_another_run(run, tmp_path):
+def _stand_in_step(net, tx, pretrain_config, loss, devices=None, *, warm_start=False):
+    """A pretraining step that leaves the state as it is: what the refusals below read is the
+    checkpoint's bookkeeping, not its weights, and compiling the real step costs a minute."""
+    def step(state, batch):
+        return state, {"loss": 0.0, "ce": 0.0, "photometric": 0.0}
+    step.place_state = lambda state: state
+    step.shard_batch = lambda batch: batch
+    return step
+
+
+def test_resume_refuses_another_run(run, tmp_path, monkeypatch):
+    monkeypatch.setattr(pretrain.steps, "make_pretrain_step", _stand_in_step)
     with pytest.raises(CheckpointError, match="no pretraining checkpoint"):
         run(tmp_path, tiny_config(steps=2), resume=True)
     run(tmp_path, tiny_config(steps=2))
