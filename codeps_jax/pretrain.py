@@ -78,6 +78,22 @@ def stack(examples: list[dict]) -> dict[str, np.ndarray]:
     return {k: np.stack([e[k] for e in examples]) for k in examples[0]}
 
 
+def _next_examples(indices, dataset, hw: tuple[int, int], config: Config, count: int,
+                   warm_start: bool) -> tuple[list[dict], int]:
+    """The next `count` training examples from the position stream `indices`, and how many frames
+    were skipped as bad (reported) on the way."""
+    examples, skipped = [], 0
+    while len(examples) < count:
+        i = next(indices)
+        try:
+            examples.append(training_example(resize_sample(dataset[i], hw), config,
+                                             warm_start=warm_start))
+        except BadFrameError as e:
+            log.warning("pretrain: skipping %s", e)
+            skipped += 1
+    return examples, skipped
+
+
 def _resume_key(config: Config) -> dict:
     """What a resumed run's config must share with the checkpoint's: all but the step count,
     the logging / checkpoint intervals and the process layout."""
@@ -180,15 +196,8 @@ def pretrain(config: Config, out_dir: Path, *, dataset: Any = None, variables: d
         state = step.place_state(state)
         bar.set_description(name)
         for it in range(done, end):
-            examples = []
-            while len(examples) < local_bs:
-                i = next(indices)
-                drawn += 1
-                try:
-                    examples.append(training_example(resize_sample(dataset[i], hw), config,
-                                                     warm_start=warm_start))
-                except BadFrameError as e:
-                    log.warning("pretrain: skipping %s", e)
+            examples, skipped = _next_examples(indices, dataset, hw, config, local_bs, warm_start)
+            drawn += len(examples) + skipped
             state, terms = step(state, step.shard_batch(stack(examples)))
             if it % config.pretrain.log_every == 0 or it == config.pretrain.steps - 1:
                 terms = {k: float(v) for k, v in jax.device_get(terms).items()}

@@ -12,7 +12,7 @@ turned into [0, 1] floats on the device. Intrinsics travel as float32 [..., 4] =
 from __future__ import annotations
 
 import functools
-from typing import Any, Mapping
+from typing import Any, Mapping, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -220,6 +220,160 @@ def mixed_images(key, *, source_t, source_sem, source_k, mix_targets, mix_target
     return images, labels
 
 
+class _AdaptInputs(NamedTuple):
+    """What one adaptation step feeds its networks and losses (built by `_adapt_inputs`).
+
+    group_t float [1 + Nt, 3, Ht, Wt, 3] (online, then target replay: the network inputs),
+    group_s float [Ns, 3, Hs, Ws, 3] (source replay), frames_t / frames_s: what the photometric
+    losses compare (the same, or un-jittered), k_t float [1 + Nt, 4], target_valid float [Nt];
+    nt, ns: the replay counts (static).
+    """
+    group_t: jax.Array
+    group_s: jax.Array
+    frames_t: jax.Array
+    frames_s: jax.Array
+    k_t: jax.Array
+    target_valid: jax.Array
+    nt: int
+    ns: int
+
+
+def _adapt_inputs(batch: Mapping[str, jax.Array], k_jit_t: jax.Array, k_jit_s: jax.Array,
+                  adapt: AdaptConfig, loss: LossesConfig) -> _AdaptInputs:
+    """The batch's uint8 triplets -> the networks' float inputs: the source replay
+    histogram-matched to the online frame t, the replay colour-jittered (one draw per triplet),
+    the online triplet as is."""
+    online = to_float(batch["online"])[None]                   # [1, 3, Ht, Wt, 3]
+    target = to_float(batch["target"])                          # [Nt, 3, Ht, Wt, 3]
+    nt = target.shape[0]
+    ns = batch["source"].shape[0]
+    target_valid = batch["target_valid"].astype(jnp.float32)
+    if ns and adapt.histogram_matching:  # styled like the (un-jittered) online frame t
+        source_hm = match_triplets(batch["source"], jnp.broadcast_to(
+            batch["online"][1], (ns,) + batch["online"].shape[1:]), adapt.match_triplets_jointly)
+        source = to_float(source_hm)
+    elif ns:
+        source = to_float(batch["source"])
+    else:  # "online image only" / "target replay" baselines: no source replay at all
+        source = jnp.zeros((0,) + batch["source"].shape[1:], jnp.float32)
+
+    # Network inputs: online as is, replay colour-jittered (one draw per triplet).
+    group_t = jnp.concatenate([online, jitter_triplets(k_jit_t, target, adapt.color_jitter)], axis=0)
+    group_s = jitter_triplets(k_jit_s, source, adapt.color_jitter) if ns else source
+    # What the photometric and smoothness losses compare: the network inputs (the release) or
+    # the un-jittered frames.
+    if loss.photometric.jittered_targets:
+        frames_t, frames_s = group_t, group_s
+    else:
+        frames_t, frames_s = jnp.concatenate([online, target], axis=0), source
+    k_t = jnp.concatenate([batch["online_k"][None], batch["target_k"]], axis=0)
+    return _AdaptInputs(group_t, group_s, frames_t, frames_s, k_t, target_valid, nt, ns)
+
+
+def _mixes(k_mix: jax.Array, batch: Mapping[str, jax.Array], x: _AdaptInputs, pseudo: jax.Array,
+           adapt: AdaptConfig) -> tuple[jax.Array, jax.Array | None, int]:
+    """The semantic head's source-camera inputs: (source frames t then the m mixed images
+    [Ns + m, Hs, Ws, 3], the mixes' labels [m, Hs, Ws] or None, m).
+
+    Mix 0 targets the online frame, mix 1 a target-replay frame (the online frame while the target
+    buffer is still empty); `pseudo` [min(2, 1 + Nt), Ht, Wt] labels them.
+    """
+    nt, ns = x.nt, x.ns
+    m = min(adapt.batch.mixed, ns) if adapt.mixing.mode != "none" else 0
+    if not m:
+        return x.group_s[:, 1], None, 0
+    idx = jnp.array([0] + [1] * (m - 1)) if min(2, 1 + nt) > 1 else jnp.zeros((m,), jnp.int32)
+    use_replay = (idx == 1) & (x.target_valid[0] > 0 if nt else False)
+    idx = jnp.where(use_replay, idx, 0)
+    mix_targets = x.group_t[idx, 1]
+    # the source image is styled like the un-jittered target image (the release)
+    plain_t = jnp.concatenate([batch["online"][None, 1], batch["target"][:, 1]], axis=0)
+    mix_labels = pseudo[idx]
+    mixed, mixed_labels = mixed_images(
+        k_mix, source_t=batch["source"][:m, 1], source_sem=batch["source_semantic"][:m],
+        source_k=batch["source_k"][:m], mix_targets=mix_targets,
+        mix_target_labels=mix_labels, target_k=x.k_t[idx], mixing=adapt.mixing,
+        jitter=adapt.color_jitter, mix_references=plain_t[idx])
+    return jnp.concatenate([x.group_s[:, 1], mixed], axis=0), mixed_labels, m
+
+
+def _adaptation_loss(tp, *, p0, stats0, feats_t0, feats_s0, group_sem, mixed_labels, m: int,
+                     x: _AdaptInputs, batch: Mapping[str, jax.Array], k_noise: jax.Array,
+                     window_full: jax.Array, window_mean: jax.Array, net: CoDEPSNet,
+                     adapt: AdaptConfig, loss: LossesConfig):
+    """The adaptation loss of the trainable parameters `tp`: photometric + smoothness over the
+    online, target-replay and source-replay triplets (the motion gate and empty slots weighted
+    out), bootstrapped cross-entropy on the source frames and the mixes.
+
+    Returns (total, (terms, the trainable modules' new batch statistics, the online frame's motion
+    magnitude, gated)).
+    """
+    trainable = adapt.trainable.modules()
+    nt, ns = x.nt, x.ns
+    group_t, group_s = x.group_t, x.group_s
+    p = {**p0, **tp}
+    stats = dict(stats0)
+    if "encoder" in trainable:  # GUDA-style variant: the shared encoder learns from depth
+        feats_t, st = encode_frames(net, p, stats, group_t[:, 1], True)
+        stats["encoder"] = st
+        feats_s = encode_frames(net, p, stats, group_sem, True)[0] if ns else None
+    else:
+        feats_t, feats_s = feats_t0, feats_s0
+    # The pose network runs on each group in its own pass, in the release's order: source
+    # replay, the online triplet alone, target replay. In training mode each pass normalises
+    # with its own batch statistics and updates the running ones in turn; while the target
+    # buffer is empty (filler slots only) the release has no target-replay pass, so that
+    # update is dropped.
+    train_pose = "pose_encoder" in trainable
+    if ns:
+        poses_s, st = pair_poses(net, p, stats, group_s, train_pose)
+        if train_pose:
+            stats.update(st)
+    poses_t, st = pair_poses(net, p, stats, group_t[:1], train_pose)
+    if train_pose:
+        stats.update(st)
+    if nt:
+        poses_r, st = pair_poses(net, p, stats, group_t[1:], train_pose)
+        if train_pose:
+            stats.update(select_tree(jnp.any(x.target_valid > 0), st, _pose_vars(stats)))
+        poses_t = jnp.concatenate([poses_t, poses_r], axis=0)
+    disp_t, depth_t = net.depth(p["depth_head"], feats_t)
+    kn_t, kn_s = jax.random.split(k_noise)
+    pe_t, sm_t = photometric_and_smoothness(x.frames_t, depth_t, disp_t, x.k_t, poses_t, kn_t,
+                                            loss.photometric)
+    pe_s = sm_s = jnp.zeros((0,))
+    if ns:
+        feats_src = jax.tree.map(lambda f: f[:ns], feats_s)
+        disp_s, depth_s = net.depth(p["depth_head"], feats_src)
+        pe_s, sm_s = photometric_and_smoothness(x.frames_s, depth_s, disp_s, batch["source_k"],
+                                                poses_s, kn_s, loss.photometric)
+
+    magnitude = jax.lax.stop_gradient(jnp.mean(jnp.linalg.norm(poses_t[0, :, :3, 3], axis=-1)))
+    gate = adapt.motion_gate
+    gated = gate.enabled & window_full & (window_mean > gate.factor * magnitude)
+    w = jnp.concatenate([jnp.where(gated, 0.0, 1.0)[None], x.target_valid, jnp.ones((ns,))])
+    pe = _weighted_mean(jnp.concatenate([pe_t, pe_s]), w)
+    sm = _weighted_mean(jnp.concatenate([sm_t, sm_s]), w)
+
+    bce = functools.partial(losses.bootstrapped_cross_entropy,
+                            top_k_fraction=loss.semantic_loss.top_k,
+                            on_probabilities=loss.semantic_loss.on_probabilities)
+    ce_source = ce_mix = jnp.zeros(())
+    if ns:
+        logits = net.semantics(p["semantic_head"], feats_s)
+        ce_source = bce(logits[:ns], batch["source_semantic"].astype(jnp.int32),
+                        batch["source_weights"])
+    if m:
+        ce_mix = bce(logits[ns:], mixed_labels.astype(jnp.int32),
+                     jnp.ones(mixed_labels.shape, jnp.float32))
+    lw = adapt.loss_weights
+    total = (lw.depth_recon * pe + lw.depth_smooth * sm
+             + lw.semantic_source * ce_source + lw.semantic_mix * ce_mix)
+    terms = {"loss": total, "photometric": pe, "smoothness": sm, "ce_source": ce_source,
+             "ce_mix": ce_mix}
+    return total, (terms, {k: stats[k] for k in stats if k in trainable}, magnitude, gated)
+
+
 def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPSNet,
                tx: optax.GradientTransformation, adapt: AdaptConfig, loss: LossesConfig,
                post: EvalConfig):
@@ -248,35 +402,12 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
     trainable = adapt.trainable.modules()
     key = jax.random.fold_in(state.key, state.step)
     k_noise, k_jit_t, k_jit_s, k_mix, k_pick = jax.random.split(key, 5)
-
-    online = to_float(batch["online"])[None]                   # [1, 3, Ht, Wt, 3]
-    target = to_float(batch["target"])                          # [Nt, 3, Ht, Wt, 3]
-    nt = target.shape[0]
-    ns = batch["source"].shape[0]
-    target_valid = batch["target_valid"].astype(jnp.float32)
-    if ns and adapt.histogram_matching:  # styled like the (un-jittered) online frame t
-        source_hm = match_triplets(batch["source"], jnp.broadcast_to(
-            batch["online"][1], (ns,) + batch["online"].shape[1:]), adapt.match_triplets_jointly)
-        source = to_float(source_hm)
-    elif ns:
-        source = to_float(batch["source"])
-    else:  # "online image only" / "target replay" baselines: no source replay at all
-        source = jnp.zeros((0,) + batch["source"].shape[1:], jnp.float32)
-
-    # Network inputs: online as is, replay colour-jittered (one draw per triplet).
-    group_t = jnp.concatenate([online, jitter_triplets(k_jit_t, target, adapt.color_jitter)], axis=0)
-    group_s = jitter_triplets(k_jit_s, source, adapt.color_jitter) if ns else source
-    # What the photometric and smoothness losses compare: the network inputs (the release) or
-    # the un-jittered frames.
-    if loss.photometric.jittered_targets:
-        frames_t, frames_s = group_t, group_s
-    else:
-        frames_t, frames_s = jnp.concatenate([online, target], axis=0), source
-    k_t = jnp.concatenate([batch["online_k"][None], batch["target_k"]], axis=0)
+    x = _adapt_inputs(batch, k_jit_t, k_jit_s, adapt, loss)
+    nt, ns = x.nt, x.ns
 
     # The frozen encoder sees frame t of every sample once; student and EMA model share it.
     p0, stats0 = state.params, state.batch_stats
-    feats_t0, _ = encode_frames(net, p0, stats0, group_t[:, 1], False)
+    feats_t0, _ = encode_frames(net, p0, stats0, x.group_t[:, 1], False)
     feats_t0 = jax.tree.map(jax.lax.stop_gradient, feats_t0)
 
     # EMA predictions before the update: protocol 1 on the online frame, and pseudo-labels.
@@ -290,25 +421,7 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
     preds = predict_panoptic(net, ema, stats0, jax.tree.map(lambda f: f[:1], feats_t0), post,
                              logits=ema_logits[:1])
 
-    # Mixed images (source camera): mix 0 targets the online frame, mix 1 a target-replay frame
-    # (the online frame while the target buffer is still empty).
-    m = min(adapt.batch.mixed, ns) if adapt.mixing.mode != "none" else 0
-    if m:
-        idx = jnp.array([0] + [1] * (m - 1)) if n_ema > 1 else jnp.zeros((m,), jnp.int32)
-        use_replay = (idx == 1) & (target_valid[0] > 0 if nt else False)
-        idx = jnp.where(use_replay, idx, 0)
-        mix_targets = group_t[idx, 1]
-        # the source image is styled like the un-jittered target image (the release)
-        plain_t = jnp.concatenate([batch["online"][None, 1], batch["target"][:, 1]], axis=0)
-        mix_labels = pseudo[idx]
-        mixed, mixed_labels = mixed_images(
-            k_mix, source_t=batch["source"][:m, 1], source_sem=batch["source_semantic"][:m],
-            source_k=batch["source_k"][:m], mix_targets=mix_targets,
-            mix_target_labels=mix_labels, target_k=k_t[idx], mixing=adapt.mixing,
-            jitter=adapt.color_jitter, mix_references=plain_t[idx])
-        group_sem = jnp.concatenate([group_s[:, 1], mixed], axis=0)
-    else:
-        group_sem = group_s[:, 1]
+    group_sem, mixed_labels, m = _mixes(k_mix, batch, x, pseudo, adapt)
     feats_s0 = None
     if ns:
         feats_s0, _ = encode_frames(net, p0, stats0, group_sem, False)
@@ -317,69 +430,10 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
     # Motion gate bookkeeping (the window holds magnitudes of past non-gated online frames).
     window_full = state.motion_count >= state.motion_window.shape[0]
     window_mean = jnp.mean(state.motion_window)
-
-    def loss_fn(tp):
-        p = {**p0, **tp}
-        stats = dict(stats0)
-        if "encoder" in trainable:  # GUDA-style variant: the shared encoder learns from depth
-            feats_t, st = encode_frames(net, p, stats, group_t[:, 1], True)
-            stats["encoder"] = st
-            feats_s = encode_frames(net, p, stats, group_sem, True)[0] if ns else None
-        else:
-            feats_t, feats_s = feats_t0, feats_s0
-        # The pose network runs on each group in its own pass, in the release's order: source
-        # replay, the online triplet alone, target replay. In training mode each pass normalises
-        # with its own batch statistics and updates the running ones in turn; while the target
-        # buffer is empty (filler slots only) the release has no target-replay pass, so that
-        # update is dropped.
-        train_pose = "pose_encoder" in trainable
-        if ns:
-            poses_s, st = pair_poses(net, p, stats, group_s, train_pose)
-            if train_pose:
-                stats.update(st)
-        poses_t, st = pair_poses(net, p, stats, group_t[:1], train_pose)
-        if train_pose:
-            stats.update(st)
-        if nt:
-            poses_r, st = pair_poses(net, p, stats, group_t[1:], train_pose)
-            if train_pose:
-                stats.update(select_tree(jnp.any(target_valid > 0), st, _pose_vars(stats)))
-            poses_t = jnp.concatenate([poses_t, poses_r], axis=0)
-        disp_t, depth_t = net.depth(p["depth_head"], feats_t)
-        kn_t, kn_s = jax.random.split(k_noise)
-        pe_t, sm_t = photometric_and_smoothness(frames_t, depth_t, disp_t, k_t, poses_t, kn_t,
-                                                loss.photometric)
-        pe_s = sm_s = jnp.zeros((0,))
-        if ns:
-            feats_src = jax.tree.map(lambda f: f[:ns], feats_s)
-            disp_s, depth_s = net.depth(p["depth_head"], feats_src)
-            pe_s, sm_s = photometric_and_smoothness(frames_s, depth_s, disp_s, batch["source_k"],
-                                                    poses_s, kn_s, loss.photometric)
-
-        magnitude = jax.lax.stop_gradient(jnp.mean(jnp.linalg.norm(poses_t[0, :, :3, 3], axis=-1)))
-        gate = adapt.motion_gate
-        gated = gate.enabled & window_full & (window_mean > gate.factor * magnitude)
-        w = jnp.concatenate([jnp.where(gated, 0.0, 1.0)[None], target_valid, jnp.ones((ns,))])
-        pe = _weighted_mean(jnp.concatenate([pe_t, pe_s]), w)
-        sm = _weighted_mean(jnp.concatenate([sm_t, sm_s]), w)
-
-        bce = functools.partial(losses.bootstrapped_cross_entropy,
-                                top_k_fraction=loss.semantic_loss.top_k,
-                                on_probabilities=loss.semantic_loss.on_probabilities)
-        ce_source = ce_mix = jnp.zeros(())
-        if ns:
-            logits = net.semantics(p["semantic_head"], feats_s)
-            ce_source = bce(logits[:ns], batch["source_semantic"].astype(jnp.int32),
-                            batch["source_weights"])
-        if m:
-            ce_mix = bce(logits[ns:], mixed_labels.astype(jnp.int32),
-                         jnp.ones(mixed_labels.shape, jnp.float32))
-        lw = adapt.loss_weights
-        total = (lw.depth_recon * pe + lw.depth_smooth * sm
-                 + lw.semantic_source * ce_source + lw.semantic_mix * ce_mix)
-        terms = {"loss": total, "photometric": pe, "smoothness": sm, "ce_source": ce_source,
-                 "ce_mix": ce_mix}
-        return total, (terms, {k: stats[k] for k in stats if k in trainable}, magnitude, gated)
+    loss_fn = functools.partial(
+        _adaptation_loss, p0=p0, stats0=stats0, feats_t0=feats_t0, feats_s0=feats_s0,
+        group_sem=group_sem, mixed_labels=mixed_labels, m=m, x=x, batch=batch, k_noise=k_noise,
+        window_full=window_full, window_mean=window_mean, net=net, adapt=adapt, loss=loss)
 
     tp = trainable_subtree(p0, trainable)
     grads, (terms, new_stats, magnitude, gated) = jax.grad(loss_fn, has_aux=True)(tp)
