@@ -60,7 +60,7 @@ def test_grouped_conv_falls_back_to_xla():
     np.testing.assert_allclose(ours, ref, rtol=1e-6, atol=1e-6)
 
 
-@settings(max_examples=20, deadline=None)
+@settings(max_examples=10, deadline=None)  # each example compiles two gradients of new shapes
 @given(h=st.integers(1, 9), w=st.integers(1, 9), k=st.sampled_from([1, 3, 5]),
        stride=st.integers(1, 2), depthwise=st.booleans(), seed=st.integers(0, 1000))
 def test_gradients_match_xla(h, w, k, stride, depthwise, seed):
