@@ -258,6 +258,7 @@ def _pose_bn1_moments(kernel, triplets):
     return out
 
 
+@pytest.mark.slow  # traces and compiles the step's pose passes on their own (40-50 s)
 def test_pose_network_runs_each_group_in_its_own_pass(setup):
     """Online triplet, target replay and source replay go through the train-mode pose network in
     separate passes (the release): the online pose is that of the online triplet alone, whatever
@@ -378,6 +379,7 @@ def _reference_terms(net, params, groups, ks, keys, photometric=PhotometricConfi
     return np.concatenate(pes), np.concatenate(sms)
 
 
+@pytest.mark.slow  # compiles a step of its own with recording losses (40 s)
 def test_adaptation_losses_and_mixes_see_the_images_the_release_uses(monkeypatch):
     """With a jitter that changes the images, the photometric and smoothness terms are those of
     the jittered network inputs (the online triplet itself is never jittered), not of the plain
