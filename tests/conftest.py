@@ -1,15 +1,26 @@
-"""Test-wide settings and fixtures: a persistent XLA compilation cache shared with the CLI
-subprocesses (and between test files: a program compiled once is loaded from it afterwards), and a
-model checkpoint made by init + save, for the tests that need one but no training, and the one
-compiled adaptation step of the actual network that the plumbing tests share."""
+"""Test-wide settings and fixtures: XLA:CPU's fast-compiling loop emitters, a persistent XLA
+compilation cache shared with the CLI subprocesses (and between test files: a program compiled
+once is loaded from it afterwards), and a model checkpoint made by init + save, for the tests that
+need one but no training, and the one compiled adaptation step of the actual network that the
+plumbing tests share."""
 
 import os
 import tempfile
 from pathlib import Path
 from types import SimpleNamespace
 
-import jax
-import pytest
+# The tests compile a few hundred programs, most of them small, and compiling is most of their
+# time. XLA:CPU's older loop emitters compile them about 1.6x faster than its default fusion
+# emitters (the default run: 4:09 against 6:34 on 2 cores); the results agree to float rounding.
+# Set before jax starts its backend, and inherited by the CLI and benchmark subprocesses.
+# CODEPS_TEST_XLA_DEFAULTS=1 runs the tests with XLA's own defaults, as a user's program runs.
+FAST_COMPILE_FLAG = "--xla_cpu_use_fusion_emitters=false"
+if os.environ.get("CODEPS_TEST_XLA_DEFAULTS") != "1" and \
+        FAST_COMPILE_FLAG not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = " ".join(filter(None, [os.environ.get("XLA_FLAGS"), FAST_COMPILE_FLAG]))
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 _CACHE = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                                os.path.join(tempfile.gettempdir(), "codeps_jax_test_xla_cache"))

@@ -31,7 +31,8 @@ def _free_port() -> int:
 def _env(devices: int = 1) -> dict:
     env = dict(os.environ, JAX_PLATFORMS="cpu",
                PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
-               XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+               XLA_FLAGS=" ".join(filter(None, [os.environ.get("XLA_FLAGS"),  # conftest's
+                                                 f"--xla_force_host_platform_device_count={devices}"])))
     return env
 
 

@@ -527,7 +527,8 @@ _PARALLEL = textwrap.dedent("""
 
 
 def _two_devices(network: str) -> dict:
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+    env = dict(os.environ, XLA_FLAGS=" ".join(filter(None, [os.environ.get("XLA_FLAGS"),  # conftest's
+                                                     "--xla_force_host_platform_device_count=2"])),
                JAX_PLATFORMS="cpu",
                PYTHONPATH=os.pathsep.join([os.path.dirname(__file__), os.environ.get("PYTHONPATH", "")]))
     proc = subprocess.run([sys.executable, "-c", _PARALLEL, network], env=env, capture_output=True,
