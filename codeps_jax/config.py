@@ -280,7 +280,7 @@ class DistributedConfig:
     coordinator: str | None = None  # HOST:PORT of process 0's coordinator service
     num_processes: int | None = None
     process_id: int | None = None
-    initialization_timeout_s: int = 300  # how long to wait for every process to join
+    initialization_timeout_s: int = 300  # to join, and each phase to be compiled by all
     heartbeat_timeout_s: int = 100  # a process silent this long is dead: the others stop
 
 

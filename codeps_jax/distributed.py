@@ -10,10 +10,11 @@ is loaded once per epoch by one process. Process 0 alone writes logs, progress a
 from __future__ import annotations
 
 import logging
-from typing import Iterator
+from typing import Any, Iterator
 
 import jax
 import numpy as np
+import orbax.checkpoint as ocp
 
 from codeps_jax.config import DistributedConfig
 from codeps_jax.errors import UserError
@@ -50,6 +51,29 @@ def initialize(d: DistributedConfig) -> None:
         where = d.coordinator or "the auto-detected coordinator"
         raise UserError(f"distributed: could not join the run at {where} as process "
                         f"{d.process_id} of {d.num_processes}: {str(e).splitlines()[0]}") from None
+
+
+def compiled_together(fn: Any, *args: Any, name: str, timeout_s: int) -> Any:
+    """`fn` (a `jax.jit` function) compiled for `args`, the executable to call with them; in a
+    multi-process run every process then waits at a barrier of jax's coordination service
+    (`name`: the same on every process, once per run) until all have compiled.
+
+    Each process compiles on its own and as fast as its host allows (minutes at full size on a
+    CPU, a few seconds from a warm cache), while XLA:CPU's collectives (gloo) give a peer 30 s at
+    the first all-reduce; without the barrier a process more than 30 s behind fails the others.
+    Raises UserError when not every process arrives within `timeout_s`.
+    """
+    compiled = fn.lower(*args).compile()
+    if jax.process_count() > 1:
+        try:
+            ocp.multihost.get_barrier_sync_fn()(key=name, timeout_ms=timeout_s * 1000)
+        except jax.errors.JaxRuntimeError as e:
+            if "DEADLINE_EXCEEDED" not in str(e):
+                raise
+            raise UserError(f"distributed: not every process had compiled the {name} within "
+                            f"{timeout_s} s (config key 'distributed.initialization_timeout_s'); "
+                            f"process {jax.process_index()} waited for the others") from None
+    return compiled
 
 
 def is_main_process() -> bool:

@@ -195,10 +195,16 @@ def pretrain(config: Config, out_dir: Path, *, dataset: Any = None, variables: d
             state = state.replace(opt_state=tx.init(state.params))
         state = step.place_state(state)
         bar.set_description(name)
+        run = None
         for it in range(done, end):
             examples, skipped = _next_examples(indices, dataset, hw, config, local_bs, warm_start)
             drawn += len(examples) + skipped
-            state, terms = step(state, step.shard_batch(stack(examples)))
+            batch = step.shard_batch(stack(examples))
+            if run is None:  # the processes start the phase together, each having compiled
+                run = distributed.compiled_together(
+                    step, state, batch, name=f"{name} step",
+                    timeout_s=config.distributed.initialization_timeout_s)
+            state, terms = run(state, batch)
             if it % config.pretrain.log_every == 0 or it == config.pretrain.steps - 1:
                 terms = {k: float(v) for k, v in jax.device_get(terms).items()}
                 history.append({"step": it, **terms})

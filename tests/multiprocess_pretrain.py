@@ -1,9 +1,11 @@
 """One process of a tiny pretraining, for tests/test_distributed.py (run as a script).
 
-usage: multiprocess_pretrain.py OUT STEPS [COORDINATOR NUM_PROCESSES PROCESS_ID TIMEOUT_S]
+usage: multiprocess_pretrain.py OUT STEPS [COORDINATOR NUM_PROCESSES PROCESS_ID TIMEOUT_S [DELAY_S]]
 
 Without the last four: one process on this machine's CPU devices; with them one process of a
-`jax.distributed` run whose initialisation and heartbeat time out after TIMEOUT_S. The network is
+`jax.distributed` run whose initialisation and heartbeat time out after TIMEOUT_S, which once
+joined (its backend started) waits DELAY_S seconds (default 0) before it starts the pretraining,
+as a slower host would. The network is
 the test-only depth-10 ResNet, which no checkpoint accepts: the model is written by orbax alone,
 the same multi-process save `checkpoint.save_model` makes, without its architecture file. Writes
 OUT/params-<process>.npz (this process's final variables, flattened); prints "joined" once every
@@ -12,6 +14,7 @@ process has joined the run.
 
 import dataclasses
 import sys
+import time
 from pathlib import Path
 
 import jax
@@ -43,10 +46,13 @@ def main(argv):
         config.model, encoder_depth=TEST_DEPTH, pose_encoder_depth=TEST_DEPTH))
     if len(argv) > 2:
         coordinator, n, i, timeout = argv[2], int(argv[3]), int(argv[4]), int(argv[5])
-        distributed.initialize(DistributedConfig(
+        config = dataclasses.replace(config, distributed=DistributedConfig(
             enabled=True, coordinator=coordinator, num_processes=n, process_id=i,
             initialization_timeout_s=timeout, heartbeat_timeout_s=timeout))
+        distributed.initialize(config.distributed)
+        jax.devices()  # the backend starts when every process has sent its devices
         print("joined", flush=True)
+        time.sleep(float(argv[6]) if len(argv) > 6 else 0.0)
     pretrain.save_model = save_variables
     _, variables = pretrain.pretrain(config, out, show_progress=False)
     flat = {jax.tree_util.keystr(k): v for k, v in

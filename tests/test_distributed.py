@@ -122,10 +122,13 @@ def test_two_processes_train_what_one_process_trains_on_the_same_global_batch(tm
     program partitioned the same way over the same global batch (the data sharding of
     `source_positions`); the gradient and BatchNorm all-reduces add two operands, in either
     order the same sum, so the parameters agree bit for bit, between the two processes too.
-    (One device against two differs by reduction-order rounding: test_steps measures that.)"""
+    (One device against two differs by reduction-order rounding: test_steps measures that.)
+    Process 1 starts its pretraining 40 s after process 0, longer than the 30 s XLA:CPU's gloo
+    collectives wait for a peer: the processes meet at a barrier once the step is compiled."""
     port, two, one = _free_port(), tmp_path / "two", tmp_path / "one"
     with _processes() as procs:
-        pair = [_start(procs, two, f"p{i}", 2, f"127.0.0.1:{port}", 2, i, 300) for i in (0, 1)]
+        pair = [_start(procs, two, f"p{i}", 2, f"127.0.0.1:{port}", 2, i, 300, 40 * i)
+                for i in (0, 1)]
         ref = _start(procs, one, "p0", 2, devices=2)
         for out, i, p in ((two, 0, pair[0]), (two, 1, pair[1]), (one, 0, ref)):
             assert _wait(p, out, f"p{i}", 1500) == 0, (out / f"p{i}.err").read_text()[-3000:]
@@ -148,6 +151,23 @@ def test_two_processes_train_what_one_process_trains_on_the_same_global_batch(tm
     assert flat.keys() == p0.keys()
     for k in p0:
         np.testing.assert_array_equal(flat[k], p0[k], err_msg=k)
+
+
+@pytest.mark.slow
+def test_a_process_that_does_not_arrive_to_compile_in_time_fails_the_others(tmp_path):
+    """Process 1 starts its pretraining 3 initialisation timeouts late: process 0, having
+    compiled, waits at the barrier that long and stops with an error naming the config key; so
+    does process 1 when it arrives at a barrier process 0 has left."""
+    port, timeout = _free_port(), 20
+    with _processes() as procs:
+        pair = [_start(procs, tmp_path, f"p{i}", 1, f"127.0.0.1:{port}", 2, i, timeout,
+                       3 * timeout * i) for i in (0, 1)]
+        rcs = [_wait(p, tmp_path, f"p{i}", 600) for i, p in enumerate(pair)]
+    for i, rc in enumerate(rcs):
+        err = (tmp_path / f"p{i}.err").read_text()
+        assert rc != 0, err[-3000:]
+        assert ("not every process had compiled the pretrain step within 20 s (config key "
+                "'distributed.initialization_timeout_s')") in err, err[-3000:]
 
 
 @pytest.mark.slow

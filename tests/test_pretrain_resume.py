@@ -82,6 +82,7 @@ def test_resumed_twice_across_the_phase_switch(run, tmp_path):
 def _stand_in_step(net, tx, pretrain_config, loss, devices=None, *, warm_start=False):
     """A pretraining step that leaves the state as it is: what the refusals below read is the
     checkpoint's bookkeeping, not its weights, and compiling the real step costs a minute."""
+    @jax.jit
     def step(state, batch):
         return state, {"loss": 0.0, "ce": 0.0, "photometric": 0.0}
     step.place_state = lambda state: state
