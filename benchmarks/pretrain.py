@@ -109,11 +109,17 @@ def measure(count: str, args) -> dict:
     host_batch = synthetic_batch(args.batch // processes, args.size, net.num_classes,
                                  seed=jax.process_index())
 
-    times = []
+    from codeps_jax import distributed
+
+    times, run = [], None
     for _ in range(args.iters + 1):  # call 0 compiles (and traces: inside the conv choice)
         t = time.perf_counter()
-        with conv_implementation(args.conv):
-            state, terms = step(state, step.shard_batch(host_batch))
+        batch = step.shard_batch(host_batch)
+        if run is None:  # with several processes: until every one has compiled
+            with conv_implementation(args.conv):
+                run = distributed.compiled_together(step, state, batch, name="pretrain step",
+                                                    timeout_s=600)
+        state, terms = run(state, batch)
         jax.block_until_ready(terms)
         times.append(time.perf_counter() - t)
     median_s = statistics.median(times[1:])
