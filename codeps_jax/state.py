@@ -19,8 +19,10 @@ class TrainState:
     Attributes:
       step: int32 [] number of steps taken (accepted or rejected).
       params: {module: params subtree} of the student.
-      ema_params: {module: params subtree}; modules under EMA average the student, others copy it.
-        The EMA model predicts the pseudo-labels and is the model that is evaluated.
+      ema_params: {module: params subtree}; modules under EMA average the student, other trained
+        modules copy it, frozen ones are (bit for bit) the student's, made once by
+        `create_train_state`. The EMA model predicts the pseudo-labels and is the model that is
+        evaluated.
       batch_stats: {module: BatchNorm statistics subtree} (shared by student and EMA model).
       opt_state: Adam state over the *trainable* modules only (frozen modules have no moments).
       key: PRNG key; each step uses `fold_in(key, step)`.

@@ -441,7 +441,11 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
     updates, opt_state = tx.update(grads, state.opt_state, tp)
     new_params = {**p0, **optax.apply_updates(tp, updates)}
     new_batch_stats = {**stats0, **new_stats}
-    new_ema = ema_update(ema, new_params, alpha=adapt.ema.alpha, modules=adapt.ema.modules)
+    # A module neither trained nor averaged is the student's, unchanged: the EMA model keeps its
+    # copy (create_train_state made it; no step changes either) instead of copying it again.
+    kept = {m: ema[m] for m in ema if m not in trainable and m not in adapt.ema.modules}
+    new_ema = ema_update(ema, {m: p for m, p in new_params.items() if m not in kept},
+                         alpha=adapt.ema.alpha, modules=adapt.ema.modules)
 
     add = accepted & ~gated & jnp.isfinite(magnitude)
     slot = state.motion_count % state.motion_window.shape[0]
@@ -449,7 +453,7 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
     new_state = state.replace(
         step=state.step + 1,
         params=select_tree(accepted, new_params, p0),
-        ema_params=select_tree(accepted, new_ema, ema),
+        ema_params={**select_tree(accepted, new_ema, {m: ema[m] for m in new_ema}), **kept},
         batch_stats=select_tree(accepted, new_batch_stats, stats0),
         opt_state=select_tree(accepted, opt_state, state.opt_state),
         motion_window=window,

@@ -75,10 +75,12 @@ def test_stream_compiles_once_frozen_bitwise_ema_closed_form(setup):
         assert bool(out["accepted"])
         students.append(jax.device_get(state.params["semantic_head"]))
     assert len(TRACES[0]) == 1, "the adaptation step was traced more than once for one stream"
-    # frozen modules (and their BatchNorm statistics) are bitwise unchanged
+    # frozen modules (and their BatchNorm statistics) are bitwise unchanged, the EMA model's too
     for m in frozen0:
-        for a, b in zip(jax.tree.leaves(frozen0[m]), jax.tree.leaves(state.params[m])):
+        for a, b, e in zip(jax.tree.leaves(frozen0[m]), jax.tree.leaves(state.params[m]),
+                           jax.tree.leaves(state.ema_params[m])):
             np.testing.assert_array_equal(a, np.asarray(b))
+            np.testing.assert_array_equal(a, np.asarray(e))
         for a, b in zip(jax.tree.leaves(stats0[m]), jax.tree.leaves(state.batch_stats[m])):
             np.testing.assert_array_equal(a, np.asarray(b))
     # trained modules did change; the trained pose encoder's BN statistics too
