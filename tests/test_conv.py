@@ -1,5 +1,7 @@
 """The im2col convolution lowering equals XLA's convolution (values and gradients)."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -148,3 +150,44 @@ def test_auto_uses_im2col_only_where_it_pays():
     assert lowered_to_xla((2, 48, 176, 64), (3, 3, 64, 64))         # large map: XLA is as fast
     assert not lowered_to_xla((2, 48, 176, 64), (1, 1, 64, 256))    # 1x1: a plain matmul
     assert not lowered_to_xla((2, 48, 176, 64), (5, 5, 1, 64), groups=64)  # depthwise
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="'auto' is XLA's kernel off the CPU")
+@pytest.mark.parametrize("hw,cin,cout,k,padding", [
+    ((9, 13), 64, 14, 3, ((1, 1), (1, 1))),      # the semantic head's last conv, small
+    ((7, 6), 96, 32, 3, ((2, 0), (0, 1))),       # uneven explicit padding
+    ((8, 9), 64, 1, 3, "VALID"),                 # the disparity conv (reflection-padded input)
+    ((24, 25), 64, 64, 5, "SAME"),               # 5x5 on a map above _MAX_PIXELS
+])
+def test_matmul_gradients_match_xla(hw, cin, cout, k, padding):
+    """Few outputs from many inputs: XLA's forward, the gradients as matmuls; same numbers."""
+    x, w = _random((2, *hw, cin), 0), _random((k, k, cin, cout), 1)
+
+    def loss(impl, x, w):
+        with conv_implementation(impl):
+            y = conv_general_dilated(x, w, (1, 1), padding, dimension_numbers=DN)
+        return jnp.sum(jnp.sin(y))
+
+    grad = lambda impl: jax.grad(functools.partial(loss, impl), argnums=(0, 1))
+    # One convolution (the forward) in the gradient program under "auto", three under "xla".
+    assert str(jax.make_jaxpr(grad("auto"))(x, w)).count("conv_general_dilated") == 1
+    assert str(jax.make_jaxpr(grad("xla"))(x, w)).count("conv_general_dilated") == 3
+    (v_ours, g_ours), (v_ref, g_ref) = (jax.jit(jax.value_and_grad(
+        functools.partial(loss, impl), argnums=(0, 1)))(x, w) for impl in ("auto", "xla"))
+    np.testing.assert_allclose(v_ours, v_ref, rtol=1e-6)
+    for a, b in zip(g_ours, g_ref):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(b))))
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="'auto' is XLA's kernel off the CPU")
+def test_matmul_gradients_only_where_they_pay():
+    def convs_in_gradient(x_shape, w_shape, stride=1):
+        fn = lambda x, w: jnp.sum(conv_general_dilated(x, w, (stride, stride), "SAME",
+                                                       dimension_numbers=DN))
+        jaxpr = jax.make_jaxpr(jax.grad(fn, argnums=(0, 1)))(jnp.zeros(x_shape), jnp.zeros(w_shape))
+        return str(jaxpr).count("conv_general_dilated")
+
+    assert convs_in_gradient((1, 40, 40, 240), (3, 3, 240, 14)) == 1
+    assert convs_in_gradient((1, 40, 40, 16), (3, 3, 16, 16)) == 3       # few inputs: XLA's
+    assert convs_in_gradient((1, 40, 40, 128), (3, 3, 128, 128)) == 3    # many outputs: XLA's
+    assert convs_in_gradient((1, 40, 40, 64), (3, 3, 64, 32), stride=2) == 3  # strided: XLA's

@@ -12,8 +12,9 @@ else (input dilation, grouped convolutions that are not depthwise), it calls XLA
 
 `conv_implementation("xla" | "im2col" | "auto")` picks the lowering for the code traced inside it
 (default "auto": on the CPU, im2col for the convolutions where it is faster — see _MIN_COUT and
-_MAX_PIXELS — and XLA's kernel for the rest); the choice is made at trace time, so a jitted
-function keeps the lowering it was traced with.
+_MAX_PIXELS — and XLA's kernel for the rest, where stride-1 convolutions with many inputs and
+few outputs take their gradients as two matmuls instead of XLA's — see _GRAD_MIN_CIN); the
+choice is made at trace time, so a jitted function keeps the lowering it was traced with.
 """
 
 from __future__ import annotations
@@ -41,6 +42,15 @@ _IMPL: contextvars.ContextVar[str] = contextvars.ContextVar("codeps_jax_conv_imp
 # peak RSS 11.0 vs 7.2 GB, compile 154 vs 111 s).
 _MIN_COUT = 64
 _MAX_PIXELS = 512
+# Where "auto" keeps XLA's forward kernel but computes the gradients as two matmuls (see
+# `_conv_matmul_grads`): stride-1, undilated k x k convolutions (k > 1) with at least _GRAD_MIN_CIN
+# inputs and at most _GRAD_MAX_COUT outputs. XLA:CPU's own weight gradient of these runs 3-10x
+# slower than their forward; the matmul form of input and weight gradient together is 1.3-2x
+# faster than XLA's (240->14 on 4 maps of 256x512: 1.97 -> 1.53 s forward + backward; 64->64 on
+# 10 maps of 48x176: 0.65 -> 0.32 s). With fewer inputs or more outputs XLA's gradients are as
+# fast or faster (16->16 on 192x704: 0.20 against 0.65 s; 128->128 on 24x88: 0.19 against 0.25 s).
+_GRAD_MIN_CIN = 64
+_GRAD_MAX_COUT = 64
 _NHWC = lax.ConvDimensionNumbers(lhs_spec=(0, 3, 1, 2), rhs_spec=(3, 2, 0, 1), out_spec=(0, 3, 1, 2))
 
 
@@ -116,6 +126,10 @@ def conv_general_dilated(lhs: jax.Array, rhs: jax.Array, window_strides: Sequenc
         return native()  # let XLA report the empty output the same way it always does
     if _IMPL.get() == "auto" and not (depthwise or kh * kw == 1
                                       or (rhs.shape[3] >= _MIN_COUT and ho * wo <= _MAX_PIXELS)):
+        if (sh == sw == dh == dw == 1 and not depthwise and feature_group_count == 1
+                and cin >= _GRAD_MIN_CIN and rhs.shape[3] <= _GRAD_MAX_COUT
+                and precision is None and preferred_element_type is None):
+            return _conv_matmul_grads(lhs, rhs, tuple(pads))
         return native()
 
     def tap(i: int, j: int) -> jax.Array:  # [N, Ho, Wo, Cin] input seen by kernel tap (i, j)
@@ -130,6 +144,57 @@ def conv_general_dilated(lhs: jax.Array, rhs: jax.Array, window_strides: Sequenc
     cols = tap(*taps[0]) if len(taps) == 1 else jnp.concatenate([tap(i, j) for i, j in taps], -1)
     return jnp.dot(cols, rhs.reshape(kh * kw * cin, rhs.shape[3]), precision=precision,
                    preferred_element_type=preferred_element_type)
+
+
+def _conv_stride1(x: jax.Array, kernel: jax.Array, pads) -> jax.Array:
+    return lax.conv_general_dilated(x, kernel, (1, 1), pads, dimension_numbers=_NHWC)
+
+
+def _gradient_columns(dy: jax.Array, kernel_hw: tuple[int, int], pads,
+                      hw: tuple[int, int]) -> jax.Array:
+    """[N, H, W, kh*kw*Cout]: tap (a, b) holds dy[p + pad - (a, b)] (zero outside dy).
+
+    For y = conv(x, k) with stride 1 and padding `pads` (x [N, H, W, Cin], dy like y), the input
+    gradient is dx[p] = sum_(a, b) dy[p + pad - (a, b)] k[a, b]^T and the weight gradient is
+    dk[a, b] = sum_p x[p]^T dy[p + pad - (a, b)]: both are matmuls with these columns.
+    """
+    kh, kw = kernel_hw
+    (top, _), (left, _) = pads
+    h, w = hw
+    padded = jnp.pad(dy, ((0, 0), (kh - 1, kh - 1), (kw - 1, kw - 1), (0, 0)))
+    return jnp.concatenate(
+        [lax.slice(padded, (0, top + kh - 1 - a, left + kw - 1 - b, 0),
+                   (dy.shape[0], top + kh - 1 - a + h, left + kw - 1 - b + w, dy.shape[3]))
+         for a in range(kh) for b in range(kw)], -1)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _conv_matmul_grads(x: jax.Array, kernel: jax.Array, pads) -> jax.Array:
+    """Stride-1 NHWC/HWIO convolution: XLA's forward kernel, gradients as two matmuls.
+
+    Args:
+      x: [N, H, W, Cin]; kernel: [kh, kw, Cin, Cout]; pads: ((top, bottom), (left, right)).
+    Returns:
+      [N, H + top + bottom - kh + 1, W + left + right - kw + 1, Cout].
+    """
+    return _conv_stride1(x, kernel, pads)
+
+
+def _conv_matmul_grads_fwd(x, kernel, pads):
+    return _conv_stride1(x, kernel, pads), (x, kernel)
+
+
+def _conv_matmul_grads_bwd(pads, residuals, dy):
+    x, kernel = residuals
+    kh, kw, cin, cout = kernel.shape
+    cols = _gradient_columns(dy, (kh, kw), pads, x.shape[1:3])  # [N, H, W, kh*kw*Cout]
+    kernel_t = kernel.reshape(kh * kw, cin, cout).transpose(0, 2, 1).reshape(kh * kw * cout, cin)
+    dx = jnp.dot(cols, kernel_t)
+    dk = jnp.dot(x.reshape(-1, cin).T, cols.reshape(-1, kh * kw * cout))  # [Cin, kh*kw*Cout]
+    return dx, dk.reshape(cin, kh, kw, cout).transpose(1, 2, 0, 3)
+
+
+_conv_matmul_grads.defvjp(_conv_matmul_grads_fwd, _conv_matmul_grads_bwd)
 
 
 # flax's nn.Conv with this lowering; the parameters ("kernel", "bias") are nn.Conv's.
