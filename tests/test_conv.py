@@ -190,4 +190,33 @@ def test_matmul_gradients_only_where_they_pay():
     assert convs_in_gradient((1, 40, 40, 240), (3, 3, 240, 14)) == 1
     assert convs_in_gradient((1, 40, 40, 16), (3, 3, 16, 16)) == 3       # few inputs: XLA's
     assert convs_in_gradient((1, 40, 40, 128), (3, 3, 128, 128)) == 3    # many outputs: XLA's
-    assert convs_in_gradient((1, 40, 40, 64), (3, 3, 64, 32), stride=2) == 3  # strided: XLA's
+    assert convs_in_gradient((1, 40, 40, 128), (3, 3, 128, 32), stride=2) == 3  # strided, wide
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="'auto' is XLA's kernel off the CPU")
+@pytest.mark.parametrize("hw,cin,cout,k,stride,padding", [
+    ((48, 50), 6, 64, 7, 2, ((3, 3), (3, 3))),   # the pose network's stem, output above 512 px
+    ((31, 40), 3, 8, 3, 2, "SAME"),              # asymmetric SAME padding
+    ((30, 41), 5, 7, 5, 3, "VALID"),
+])
+def test_strided_weight_gradient_from_input_columns_matches_xla(hw, cin, cout, k, stride, padding):
+    """Strided, few inputs: XLA's forward and input gradient, the weight gradient as one matmul."""
+    x, w = _random((2, *hw, cin), 0), _random((k, k, cin, cout), 1)
+
+    def loss(impl, x, w):
+        with conv_implementation(impl):
+            y = conv_general_dilated(x, w, (stride, stride), padding, dimension_numbers=DN)
+        return jnp.sum(jnp.sin(y))
+
+    grads = {impl: jax.jit(jax.value_and_grad(functools.partial(loss, impl), argnums=(0, 1)))
+             for impl in ("auto", "xla")}
+    # Compiled: the forward and the input gradient are XLA's convolutions, the weight gradient
+    # is the one matmul; only the weight gradient asked for: the input gradient is not computed.
+    hlo = grads["auto"].lower(x, w).compile().as_text()
+    assert (hlo.count(" convolution("), hlo.count(" dot(")) == (2, 1)
+    weight_only = jax.jit(jax.grad(functools.partial(loss, "auto"), argnums=1))
+    assert weight_only.lower(x, w).compile().as_text().count(" convolution(") == 1
+    (v_ours, g_ours), (v_ref, g_ref) = grads["auto"](x, w), grads["xla"](x, w)
+    np.testing.assert_allclose(v_ours, v_ref, rtol=1e-6)
+    for a, b in zip(g_ours, g_ref):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(b))))

@@ -13,7 +13,8 @@ else (input dilation, grouped convolutions that are not depthwise), it calls XLA
 `conv_implementation("xla" | "im2col" | "auto")` picks the lowering for the code traced inside it
 (default "auto": on the CPU, im2col for the convolutions where it is faster — see _MIN_COUT and
 _MAX_PIXELS — and XLA's kernel for the rest, where stride-1 convolutions with many inputs and
-few outputs take their gradients as two matmuls instead of XLA's — see _GRAD_MIN_CIN); the
+few outputs take their gradients as two matmuls instead of XLA's — see _GRAD_MIN_CIN — and
+strided ones with few inputs their weight gradient as one — see _WGRAD_MAX_COLUMNS); the
 choice is made at trace time, so a jitted function keeps the lowering it was traced with.
 """
 
@@ -51,6 +52,12 @@ _MAX_PIXELS = 512
 # fast or faster (16->16 on 192x704: 0.20 against 0.65 s; 128->128 on 24x88: 0.19 against 0.25 s).
 _GRAD_MIN_CIN = 64
 _GRAD_MAX_COUT = 64
+# Where "auto" keeps XLA's forward kernel and input gradient but computes the weight gradient as
+# one matmul of the input's columns (see `_conv_input_columns_grad`): strided, undilated k x k
+# convolutions whose columns are narrow, kh*kw*Cin <= _WGRAD_MAX_COLUMNS. XLA:CPU's weight gradient
+# of a ResNet stem (7x7, stride 2, 6->64, the pose network's, 10 images of 192x704) takes 17x its
+# forward; the matmul form takes the whole forward + backward from 2.59 to 0.78 s.
+_WGRAD_MAX_COLUMNS = 576
 _NHWC = lax.ConvDimensionNumbers(lhs_spec=(0, 3, 1, 2), rhs_spec=(3, 2, 0, 1), out_spec=(0, 3, 1, 2))
 
 
@@ -130,6 +137,10 @@ def conv_general_dilated(lhs: jax.Array, rhs: jax.Array, window_strides: Sequenc
                 and cin >= _GRAD_MIN_CIN and rhs.shape[3] <= _GRAD_MAX_COUT
                 and precision is None and preferred_element_type is None):
             return _conv_matmul_grads(lhs, rhs, tuple(pads))
+        if ((sh > 1 or sw > 1) and dh == dw == 1 and not depthwise and feature_group_count == 1
+                and kh * kw * cin <= _WGRAD_MAX_COLUMNS
+                and precision is None and preferred_element_type is None):
+            return _conv_input_columns_grad(lhs, rhs, (sh, sw), tuple(pads))
         return native()
 
     def tap(i: int, j: int) -> jax.Array:  # [N, Ho, Wo, Cin] input seen by kernel tap (i, j)
@@ -195,6 +206,50 @@ def _conv_matmul_grads_bwd(pads, residuals, dy):
 
 
 _conv_matmul_grads.defvjp(_conv_matmul_grads_fwd, _conv_matmul_grads_bwd)
+
+
+def _input_columns(x: jax.Array, kernel_hw: tuple[int, int], strides, pads,
+                   out_hw: tuple[int, int]) -> jax.Array:
+    """[N, Ho, Wo, kh*kw*Cin]: tap (a, b) holds the padded input seen by kernel tap (a, b)."""
+    kh, kw = kernel_hw
+    sh, sw = strides
+    ho, wo = out_hw
+    n, _, _, cin = x.shape
+    padded = jnp.pad(x, ((0, 0), pads[0], pads[1], (0, 0)))
+    return jnp.concatenate(
+        [lax.slice(padded, (0, a, b, 0), (n, a + (ho - 1) * sh + 1, b + (wo - 1) * sw + 1, cin),
+                   (1, sh, sw, 1)) for a in range(kh) for b in range(kw)], -1)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _conv_input_columns_grad(x: jax.Array, kernel: jax.Array, strides, pads) -> jax.Array:
+    """NHWC/HWIO convolution: XLA's forward and input gradient, the weight gradient as a matmul.
+
+    dk = columns(x)^T dy, the columns being `_input_columns` ([N*Ho*Wo, kh*kw*Cin]).
+
+    Args:
+      x: [N, H, W, Cin]; kernel: [kh, kw, Cin, Cout]; strides: (sh, sw); pads: ((t, b), (l, r)).
+    Returns:
+      [N, Ho, Wo, Cout].
+    """
+    return lax.conv_general_dilated(x, kernel, strides, pads, dimension_numbers=_NHWC)
+
+
+def _conv_input_columns_grad_fwd(x, kernel, strides, pads):
+    return _conv_input_columns_grad(x, kernel, strides, pads), (x, kernel)
+
+
+def _conv_input_columns_grad_bwd(strides, pads, residuals, dy):
+    x, kernel = residuals
+    kh, kw, cin, cout = kernel.shape
+    _, vjp = jax.vjp(
+        lambda x: lax.conv_general_dilated(x, kernel, strides, pads, dimension_numbers=_NHWC), x)
+    cols = _input_columns(x, (kh, kw), strides, pads, dy.shape[1:3])
+    dk = jnp.dot(cols.reshape(-1, kh * kw * cin).T, dy.reshape(-1, cout))
+    return vjp(dy)[0], dk.reshape(kh, kw, cin, cout)
+
+
+_conv_input_columns_grad.defvjp(_conv_input_columns_grad_fwd, _conv_input_columns_grad_bwd)
 
 
 # flax's nn.Conv with this lowering; the parameters ("kernel", "bias") are nn.Conv's.
