@@ -205,3 +205,14 @@ def test_compare_torch_alternates_the_programs_and_reports_ratios(tmp_path):
         t, o = r["summary"][torch_name], r["summary"]["ours"]
         assert ratio["speed"] == pytest.approx(t["median_s"] / o["median_s"])
         assert ratio["rss"] == pytest.approx(o["peak_rss_gb"] / t["peak_rss_gb"])
+
+
+def test_conv_grads_times_both_lowerings_and_checks_their_gradients(bench):
+    bench.start("conv_grads", "--shapes", "1,8,12,64,14;1,40,30,6,8,7,2", "--repeats", "2")
+    r = bench.result("conv_grads")
+    assert [row["shape"] for row in r["rows"]] == [[1, 8, 12, 64, 14, 3, 1],
+                                                   [1, 40, 30, 6, 8, 7, 2]]
+    for row in r["rows"]:
+        for key in ("forward_ms", "xla_fwd_bwd_ms", "auto_fwd_bwd_ms", "speedup"):
+            assert _positive_finite(row[key]), (key, row)
+        assert row["max_rel_grad_diff"] < 1e-4, row
