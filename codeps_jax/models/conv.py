@@ -45,18 +45,20 @@ _MIN_COUT = 64
 _MAX_PIXELS = 512
 # Where "auto" keeps XLA's forward kernel but computes the gradients as two matmuls (see
 # `_conv_matmul_grads`): stride-1, undilated k x k convolutions (k > 1) with at least _GRAD_MIN_CIN
-# inputs and at most _GRAD_MAX_COUT outputs. XLA:CPU's own weight gradient of these runs 3-10x
-# slower than their forward; the matmul form of input and weight gradient together is 1.3-2x
-# faster than XLA's (240->14 on 4 maps of 256x512: 1.97 -> 1.53 s forward + backward; 64->64 on
-# 10 maps of 48x176: 0.65 -> 0.32 s). With fewer inputs or more outputs XLA's gradients are as
-# fast or faster (16->16 on 192x704: 0.20 against 0.65 s; 128->128 on 24x88: 0.19 against 0.25 s).
+# inputs and at most _GRAD_MAX_COUT outputs. XLA:CPU's own backward of these takes 4-16x their
+# forward; the matmul form of input and weight gradient together is 1.3-2.7x faster than XLA's
+# (benchmarks/conv_grads.py: 240->14 on 4 maps of 256x512, 1.94 -> 1.50 s forward + backward;
+# 64->64 on 10 maps of 48x176, 0.93 -> 0.35 s). With fewer inputs or more outputs XLA's gradients
+# are as fast or faster (the same form forced: 16->16 on 5 maps of 192x704, 0.20 against 0.65 s;
+# 128->128 on 10 maps of 24x88, 0.19 against 0.25 s).
 _GRAD_MIN_CIN = 64
 _GRAD_MAX_COUT = 64
 # Where "auto" keeps XLA's forward kernel and input gradient but computes the weight gradient as
 # one matmul of the input's columns (see `_conv_input_columns_grad`): strided, undilated k x k
 # convolutions whose columns are narrow, kh*kw*Cin <= _WGRAD_MAX_COLUMNS. XLA:CPU's weight gradient
-# of a ResNet stem (7x7, stride 2, 6->64, the pose network's, 10 images of 192x704) takes 17x its
-# forward; the matmul form takes the whole forward + backward from 2.59 to 0.78 s.
+# of a ResNet stem (7x7, stride 2, 6->64, the pose network's, 10 images of 192x704) takes ~17x its
+# forward; the matmul form takes the whole forward + backward from 2.75 to 1.30 s
+# (benchmarks/conv_grads.py).
 _WGRAD_MAX_COLUMNS = 576
 _NHWC = lax.ConvDimensionNumbers(lhs_spec=(0, 3, 1, 2), rhs_spec=(3, 2, 0, 1), out_spec=(0, 3, 1, 2))
 
@@ -143,18 +145,27 @@ def conv_general_dilated(lhs: jax.Array, rhs: jax.Array, window_strides: Sequenc
             return _conv_input_columns_grad(lhs, rhs, (sh, sw), tuple(pads))
         return native()
 
-    def tap(i: int, j: int) -> jax.Array:  # [N, Ho, Wo, Cin] input seen by kernel tap (i, j)
-        return lax.slice(x, (0, i * dh, j * dw, 0),
-                         (n, i * dh + (ho - 1) * sh + 1, j * dw + (wo - 1) * sw + 1, cin),
-                         (1, sh, sw, 1))
-
-    taps = [(i, j) for i in range(kh) for j in range(kw)]
+    taps = _taps(x, (kh, kw), (sh, sw), (dh, dw), (ho, wo))
     if depthwise:  # one multiply-accumulate per tap, per channel
-        out = sum(tap(i, j) * rhs[i, j, 0] for i, j in taps)
+        out = sum(t * rhs[i // kw, i % kw, 0] for i, t in enumerate(taps))
         return out.astype(preferred_element_type) if preferred_element_type else out
-    cols = tap(*taps[0]) if len(taps) == 1 else jnp.concatenate([tap(i, j) for i, j in taps], -1)
+    cols = taps[0] if len(taps) == 1 else jnp.concatenate(taps, -1)
     return jnp.dot(cols, rhs.reshape(kh * kw * cin, rhs.shape[3]), precision=precision,
                    preferred_element_type=preferred_element_type)
+
+
+def _taps(padded: jax.Array, kernel_hw: tuple[int, int], strides: tuple[int, int],
+          dilation: tuple[int, int], out_hw: tuple[int, int]) -> list[jax.Array]:
+    """The kh*kw views [N, Ho, Wo, C] of a padded input [N, Hp, Wp, C] that the kernel's taps
+    (a, b) see, in row-major tap order (concatenated along channels: the im2col columns)."""
+    kh, kw = kernel_hw
+    sh, sw = strides
+    dh, dw = dilation
+    ho, wo = out_hw
+    n, _, _, c = padded.shape
+    return [lax.slice(padded, (0, a * dh, b * dw, 0),
+                      (n, a * dh + (ho - 1) * sh + 1, b * dw + (wo - 1) * sw + 1, c),
+                      (1, sh, sw, 1)) for a in range(kh) for b in range(kw)]
 
 
 def _conv_stride1(x: jax.Array, kernel: jax.Array, pads) -> jax.Array:
@@ -208,24 +219,11 @@ def _conv_matmul_grads_bwd(pads, residuals, dy):
 _conv_matmul_grads.defvjp(_conv_matmul_grads_fwd, _conv_matmul_grads_bwd)
 
 
-def _input_columns(x: jax.Array, kernel_hw: tuple[int, int], strides, pads,
-                   out_hw: tuple[int, int]) -> jax.Array:
-    """[N, Ho, Wo, kh*kw*Cin]: tap (a, b) holds the padded input seen by kernel tap (a, b)."""
-    kh, kw = kernel_hw
-    sh, sw = strides
-    ho, wo = out_hw
-    n, _, _, cin = x.shape
-    padded = jnp.pad(x, ((0, 0), pads[0], pads[1], (0, 0)))
-    return jnp.concatenate(
-        [lax.slice(padded, (0, a, b, 0), (n, a + (ho - 1) * sh + 1, b + (wo - 1) * sw + 1, cin),
-                   (1, sh, sw, 1)) for a in range(kh) for b in range(kw)], -1)
-
-
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
 def _conv_input_columns_grad(x: jax.Array, kernel: jax.Array, strides, pads) -> jax.Array:
     """NHWC/HWIO convolution: XLA's forward and input gradient, the weight gradient as a matmul.
 
-    dk = columns(x)^T dy, the columns being `_input_columns` ([N*Ho*Wo, kh*kw*Cin]).
+    dk = columns(x)^T dy, the columns being the input's im2col taps ([N*Ho*Wo, kh*kw*Cin]).
 
     Args:
       x: [N, H, W, Cin]; kernel: [kh, kw, Cin, Cout]; strides: (sh, sw); pads: ((t, b), (l, r)).
@@ -244,7 +242,8 @@ def _conv_input_columns_grad_bwd(strides, pads, residuals, dy):
     kh, kw, cin, cout = kernel.shape
     _, vjp = jax.vjp(
         lambda x: lax.conv_general_dilated(x, kernel, strides, pads, dimension_numbers=_NHWC), x)
-    cols = _input_columns(x, (kh, kw), strides, pads, dy.shape[1:3])
+    padded = jnp.pad(x, ((0, 0), pads[0], pads[1], (0, 0)))
+    cols = jnp.concatenate(_taps(padded, (kh, kw), strides, (1, 1), dy.shape[1:3]), -1)
     dk = jnp.dot(cols.reshape(-1, kh * kw * cin).T, dy.reshape(-1, cout))
     return vjp(dy)[0], dk.reshape(kh, kw, cin, cout)
 
