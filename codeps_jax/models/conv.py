@@ -135,13 +135,11 @@ def conv_general_dilated(lhs: jax.Array, rhs: jax.Array, window_strides: Sequenc
         return native()  # let XLA report the empty output the same way it always does
     if _IMPL.get() == "auto" and not (depthwise or kh * kw == 1
                                       or (rhs.shape[3] >= _MIN_COUT and ho * wo <= _MAX_PIXELS)):
-        if (sh == sw == dh == dw == 1 and not depthwise and feature_group_count == 1
-                and cin >= _GRAD_MIN_CIN and rhs.shape[3] <= _GRAD_MAX_COUT
-                and precision is None and preferred_element_type is None):
+        plain = (dh == dw == 1 and not depthwise and feature_group_count == 1
+                 and precision is None and preferred_element_type is None)
+        if plain and sh == sw == 1 and cin >= _GRAD_MIN_CIN and rhs.shape[3] <= _GRAD_MAX_COUT:
             return _conv_matmul_grads(lhs, rhs, tuple(pads))
-        if ((sh > 1 or sw > 1) and dh == dw == 1 and not depthwise and feature_group_count == 1
-                and kh * kw * cin <= _WGRAD_MAX_COLUMNS
-                and precision is None and preferred_element_type is None):
+        if plain and (sh > 1 or sw > 1) and kh * kw * cin <= _WGRAD_MAX_COLUMNS:
             return _conv_input_columns_grad(lhs, rhs, (sh, sw), tuple(pads))
         return native()
 
@@ -168,8 +166,9 @@ def _taps(padded: jax.Array, kernel_hw: tuple[int, int], strides: tuple[int, int
                       (1, sh, sw, 1)) for a in range(kh) for b in range(kw)]
 
 
-def _conv_stride1(x: jax.Array, kernel: jax.Array, pads) -> jax.Array:
-    return lax.conv_general_dilated(x, kernel, (1, 1), pads, dimension_numbers=_NHWC)
+def _xla_conv(x: jax.Array, kernel: jax.Array, strides, pads) -> jax.Array:
+    """XLA's NHWC/HWIO convolution, the forward of the two custom-gradient forms below."""
+    return lax.conv_general_dilated(x, kernel, strides, pads, dimension_numbers=_NHWC)
 
 
 def _gradient_columns(dy: jax.Array, kernel_hw: tuple[int, int], pads,
@@ -199,11 +198,11 @@ def _conv_matmul_grads(x: jax.Array, kernel: jax.Array, pads) -> jax.Array:
     Returns:
       [N, H + top + bottom - kh + 1, W + left + right - kw + 1, Cout].
     """
-    return _conv_stride1(x, kernel, pads)
+    return _xla_conv(x, kernel, (1, 1), pads)
 
 
 def _conv_matmul_grads_fwd(x, kernel, pads):
-    return _conv_stride1(x, kernel, pads), (x, kernel)
+    return _xla_conv(x, kernel, (1, 1), pads), (x, kernel)
 
 
 def _conv_matmul_grads_bwd(pads, residuals, dy):
@@ -230,7 +229,7 @@ def _conv_input_columns_grad(x: jax.Array, kernel: jax.Array, strides, pads) -> 
     Returns:
       [N, Ho, Wo, Cout].
     """
-    return lax.conv_general_dilated(x, kernel, strides, pads, dimension_numbers=_NHWC)
+    return _xla_conv(x, kernel, strides, pads)
 
 
 def _conv_input_columns_grad_fwd(x, kernel, strides, pads):
@@ -240,8 +239,7 @@ def _conv_input_columns_grad_fwd(x, kernel, strides, pads):
 def _conv_input_columns_grad_bwd(strides, pads, residuals, dy):
     x, kernel = residuals
     kh, kw, cin, cout = kernel.shape
-    _, vjp = jax.vjp(
-        lambda x: lax.conv_general_dilated(x, kernel, strides, pads, dimension_numbers=_NHWC), x)
+    _, vjp = jax.vjp(lambda x: _xla_conv(x, kernel, strides, pads), x)
     padded = jnp.pad(x, ((0, 0), pads[0], pads[1], (0, 0)))
     cols = jnp.concatenate(_taps(padded, (kh, kw), strides, (1, 1), dy.shape[1:3]), -1)
     dk = jnp.dot(cols.reshape(-1, kh * kw * cin).T, dy.reshape(-1, cout))
