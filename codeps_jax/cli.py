@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
+from codeps_jax import host_memory
 from codeps_jax.errors import UserError
 
 log = logging.getLogger("codeps_jax")
@@ -395,6 +396,8 @@ def enable_compilation_cache(cache: Path) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    if argv is None:  # the program itself, not a call from Python: huge-page malloc (host_memory)
+        host_memory.reexec_with_huge_pages()
     args = build_parser().parse_args(argv)
     enable_compilation_cache(Path(args.cache) if getattr(args, "cache", None) else default_cache())
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,

@@ -31,7 +31,7 @@ import numpy as np
 import optax
 from tqdm import tqdm
 
-from codeps_jax import asynchronous, batches, report, steps
+from codeps_jax import asynchronous, batches, host_memory, report, steps
 from codeps_jax.batches import build_source_buffer
 from codeps_jax.buffers import SourceBuffer, TargetBuffer
 from codeps_jax.checkpoint import architecture_of, save_model
@@ -289,12 +289,16 @@ def _host_state(run: _Run, stage: int, frame: int) -> dict:
 
 def make_update_step(net: CoDEPSNet, tx: optax.GradientTransformation, adapt: AdaptConfig,
                      losses: LossesConfig, post: EvalConfig, *, donate: bool = True) -> Callable:
-    """The jitted adaptation step. `donate=False` where another thread may still read the state
-    it replaces (the asynchronous mode's predictions): a donated state's buffers are gone."""
+    """The jitted adaptation step; its first call compiles and hands the compiler's freed memory
+    back before it runs (`host_memory.compile_then_trim`). `donate=False` where another thread
+    may still read the state it replaces (the asynchronous mode's predictions): a donated state's
+    buffers are gone."""
     if donate:
-        return steps.make_adapt_step(net, tx, adapt, losses, post)
-    return jax.jit(functools.partial(steps.adapt_step, net=net, tx=tx, adapt=adapt, loss=losses,
-                                     post=post))
+        step = steps.make_adapt_step(net, tx, adapt, losses, post)
+    else:
+        step = jax.jit(functools.partial(steps.adapt_step, net=net, tx=tx, adapt=adapt,
+                                         loss=losses, post=post))
+    return host_memory.compile_then_trim(step)
 
 
 def make_frame_predict(net: CoDEPSNet, config: Config) -> Callable:

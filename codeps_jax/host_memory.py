@@ -1,0 +1,103 @@
+"""How the process asks the C library for memory (Linux with glibc; elsewhere nothing happens).
+
+XLA:CPU allocates each call's temporaries (about 1.2 GB for the adaptation step at ResNet-101,
+96×352) and torch its tensors with `malloc`; glibc serves requests that large with a fresh
+`mmap` and unmaps them on `free`, so every step faults its temporaries in again, 4 KiB page by
+4 KiB page. With the glibc tunable `glibc.malloc.hugetlb=1` (glibc >= 2.35) malloc marks its
+mappings for transparent huge pages: 2 MiB pages, ~500x fewer faults and fewer TLB misses.
+A tunable is read once, when the process starts, so the command line re-executes itself with it
+(`reexec_with_huge_pages`); `CODEPS_JAX_HUGE_PAGES=0` turns that off. Nothing here changes a
+computed value.
+
+`trim` hands the memory that the compiler freed back to the system: glibc keeps it otherwise
+(about 3 GB after compiling the adaptation step at ResNet-101), and the step's own arrays come
+from fresh mappings on top of it. `compile_then_trim` wraps a jitted function so that its first
+call compiles, trims, and only then runs.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import os
+import platform
+import sys
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+TUNABLE = "glibc.malloc.hugetlb"
+SWITCH = "CODEPS_JAX_HUGE_PAGES"
+_THP = Path("/sys/kernel/mm/transparent_hugepage/enabled")
+
+
+def _glibc_version() -> tuple[int, ...] | None:
+    name, version = platform.libc_ver()
+    if name != "glibc" or not version:
+        return None
+    return tuple(int(v) for v in version.split(".") if v.isdigit())
+
+
+def huge_pages_available(thp_file: Path = _THP) -> bool:
+    """Linux, glibc >= 2.35 (which knows the tunable) and transparent huge pages not `never`."""
+    version = _glibc_version()
+    if sys.platform != "linux" or version is None or version < (2, 35):
+        return False
+    try:
+        return "[never]" not in thp_file.read_text()
+    except OSError:
+        return False
+
+
+def with_huge_pages(env: Mapping[str, str]) -> dict[str, str]:
+    """`env` with `glibc.malloc.hugetlb=1` added to GLIBC_TUNABLES (kept as it is if it already
+    sets that tunable, to any value)."""
+    out = dict(env)
+    tunables = [t for t in out.get("GLIBC_TUNABLES", "").split(":") if t]
+    if not any(t.split("=")[0] == TUNABLE for t in tunables):
+        out["GLIBC_TUNABLES"] = ":".join(tunables + [f"{TUNABLE}=1"])
+    return out
+
+
+def wants_reexec(env: Mapping[str, str], available: bool) -> bool:
+    """Whether a process started with `env` should start again with huge pages: they are
+    available, not switched off (CODEPS_JAX_HUGE_PAGES=0) and not set already (which also ends
+    the re-execution)."""
+    if not available or env.get(SWITCH, "1").strip().lower() in ("0", "false", "no", "off"):
+        return False
+    return with_huge_pages(env).get("GLIBC_TUNABLES") != env.get("GLIBC_TUNABLES")
+
+
+def reexec_with_huge_pages() -> None:
+    """Replaces this process by the same command line with huge-page malloc, when `wants_reexec`;
+    returns only when it does not. Call it first thing in a program's entry point."""
+    if wants_reexec(os.environ, huge_pages_available()):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os.execve(sys.executable, sys.orig_argv, with_huge_pages(os.environ))
+
+
+def trim() -> bool:
+    """malloc_trim(0): returns the freed heap memory to the system. True when memory was released."""
+    if _glibc_version() is None:
+        return False
+    return bool(ctypes.CDLL(None).malloc_trim(0))
+
+
+def compile_then_trim(jitted: Any) -> Callable:
+    """`jitted` (a `jax.jit` function) whose first call compiles it ahead (`lower().compile()`,
+    which fills jax's caches: the call after it neither traces nor compiles again), `trim`s, then
+    runs: the compiler's freed memory is gone before the program's arrays are allocated. Later
+    calls go straight to `jitted`; `.lower` is `jitted`'s."""
+    compiled_once = False
+
+    @functools.wraps(jitted)
+    def call(*args, **kwargs):
+        nonlocal compiled_once
+        if not compiled_once:
+            jitted.lower(*args, **kwargs).compile()
+            trim()
+            compiled_once = True
+        return jitted(*args, **kwargs)
+
+    call.lower = jitted.lower
+    return call

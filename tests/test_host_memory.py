@@ -1,0 +1,112 @@
+"""The process's malloc settings: the huge-page tunable, the re-execution that sets it, and the
+trim after the first compile."""
+
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from codeps_jax import host_memory
+from codeps_jax.host_memory import SWITCH, TUNABLE, wants_reexec, with_huge_pages
+
+needs_huge_pages = pytest.mark.skipif(not host_memory.huge_pages_available(),
+                                      reason="needs Linux, glibc >= 2.35 and transparent huge pages")
+
+
+@pytest.mark.parametrize("before, after", [
+    ({}, f"{TUNABLE}=1"),
+    ({"GLIBC_TUNABLES": "glibc.malloc.arena_max=2"}, f"glibc.malloc.arena_max=2:{TUNABLE}=1"),
+    ({"GLIBC_TUNABLES": f"{TUNABLE}=0"}, f"{TUNABLE}=0"),  # the user's own setting is kept
+    ({"GLIBC_TUNABLES": f"glibc.malloc.arena_max=2:{TUNABLE}=2"}, f"glibc.malloc.arena_max=2:{TUNABLE}=2"),
+])
+def test_with_huge_pages_adds_the_tunable_once(before, after):
+    env = dict(before, HOME="/x")
+    out = with_huge_pages(env)
+    assert out["GLIBC_TUNABLES"] == after and out["HOME"] == "/x"
+    assert env == dict(before, HOME="/x")  # not modified in place
+    assert with_huge_pages(out) == out
+
+
+def test_wants_reexec_only_once_and_only_when_on():
+    assert wants_reexec({}, available=True)
+    assert not wants_reexec(with_huge_pages({}), available=True)  # the re-executed process
+    assert not wants_reexec({}, available=False)
+    for off in ("0", "false", "off", "No"):
+        assert not wants_reexec({SWITCH: off}, available=True)
+    assert wants_reexec({SWITCH: "1"}, available=True)
+
+
+def test_huge_pages_unavailable_when_the_kernel_says_never(tmp_path):
+    thp = tmp_path / "enabled"
+    thp.write_text("always madvise [never]\n")
+    assert not host_memory.huge_pages_available(thp)
+    assert not host_memory.huge_pages_available(tmp_path / "missing")
+
+
+PROBE = ("import os, sys; from codeps_jax import host_memory; host_memory.reexec_with_huge_pages(); "
+         "print(os.environ.get('GLIBC_TUNABLES', '')); print(sys.argv[1:])")
+
+
+@needs_huge_pages
+def test_reexec_restarts_the_same_command_with_the_tunable():
+    env = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", SWITCH)}
+    run = lambda env: subprocess.run([sys.executable, "-c", PROBE, "a", "--b"], env=env,
+                                     capture_output=True, text=True, check=True).stdout.splitlines()
+    assert run(env) == [f"{TUNABLE}=1", "['a', '--b']"]
+    assert run(dict(env, GLIBC_TUNABLES="glibc.malloc.arena_max=2")) == [
+        f"glibc.malloc.arena_max=2:{TUNABLE}=1", "['a', '--b']"]
+    assert run(dict(env, **{SWITCH: "0"})) == ["", "['a', '--b']"]
+
+
+FAULTS = """
+import ctypes, resource
+libc = ctypes.CDLL(None)
+libc.malloc.restype = ctypes.c_void_p
+libc.free.argtypes = [ctypes.c_void_p]
+faults = []
+for _ in range(4):  # 64 MiB from malloc (numpy would advise huge pages itself), written, freed
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    block = libc.malloc(64 * 2 ** 20)
+    ctypes.memset(block, 1, 64 * 2 ** 20)
+    faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+    libc.free(block)
+print(min(faults))
+"""
+
+
+@needs_huge_pages
+def test_huge_pages_cut_the_page_faults_of_a_large_array():
+    """What the tunable is for: a fresh 64 MiB block faults in 16384 pages of 4 KiB, or ~32 of
+    2 MiB plus the 4 KiB pages of its two ends that are not 2 MiB aligned (at most ~1050 in all)."""
+    env = {k: v for k, v in os.environ.items() if k != "GLIBC_TUNABLES"}
+    faults = lambda env: int(subprocess.run([sys.executable, "-c", FAULTS], env=env, check=True,
+                                            capture_output=True, text=True).stdout)
+    plain, huge = faults(env), faults(with_huge_pages(env))
+    assert plain >= 16384 > 10 * huge, (plain, huge)
+
+
+def test_compile_then_trim_compiles_once_trims_once_and_computes_the_same(monkeypatch):
+    traces, trims = [], []
+    monkeypatch.setattr(host_memory, "trim", lambda: trims.append(1) or True)
+
+    def f(x, y):
+        traces.append(1)
+        return jnp.sin(x) * y["a"]
+
+    jitted = jax.jit(f, donate_argnums=(0,))
+    step = host_memory.compile_then_trim(jitted)
+    y = {"a": jnp.arange(5.0)}
+    expected = np.sin(np.ones(5)) * np.arange(5.0)
+    for i in range(3):
+        np.testing.assert_allclose(step(jnp.ones(5), y), expected, rtol=1e-6)
+        assert (len(traces), len(trims)) == (1, 1), i  # no second trace after lower().compile()
+    assert step.lower == jitted.lower and step.__name__ == "f"
+
+
+def test_trim_runs():
+    assert isinstance(host_memory.trim(), bool)
+
