@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from codeps_jax import steps
+from codeps_jax import host_memory, steps
 from codeps_jax.classes import NUM_CLASSES
 from codeps_jax.config import Config
 from codeps_jax.data.sample import Sample
@@ -236,6 +236,11 @@ def main(argv=None):
     cmp.add_argument("--torch-workloads", default="release,lean",
                      help="torch_reference.py workloads to run: release, lean or both")
     cmp.add_argument("--torch-threads", type=int, default=2)
+    cmp.add_argument("--torch-malloc", default="default,huge_pages",
+                     help="torch's malloc: default (as the release runs), huge_pages "
+                          "(glibc.malloc.hugetlb=1, as our command line runs) or both")
+    cmp.add_argument("--ours-without-huge-pages", action="store_true",
+                     help="also time our program with glibc's default malloc")
     cmp.add_argument("--variant", action="append", default=[], metavar="NAME=XLA_FLAGS",
                      help="also time our program with these XLA_FLAGS (repeatable); the plain "
                           "run (named ours) uses the inherited environment")
@@ -262,7 +267,9 @@ def _run(args):
     (ht, wt), (hs, ws) = args.target_size, args.source_size
     rng = np.random.default_rng(0)
     net, variables, config, tx, state = adapt_setup(args.encoder, (hs, ws))
-    step = steps.make_adapt_step(net, tx, config.adapt, config.losses, config.eval)
+    # as the online loop runs it: the first call compiles, hands the compiler's memory back, runs
+    step = host_memory.compile_then_trim(
+        steps.make_adapt_step(net, tx, config.adapt, config.losses, config.eval))
 
     source = SourceBuffer(source_spec((hs, ws)), 8, seed=0)
     for _ in range(8):
@@ -300,10 +307,12 @@ def _run(args):
     compile_s = time.perf_counter() - t
     state, _ = iteration(state, frame(1))  # second warm-up: the target slots start to fill
     totals, hosts = [], []
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     for i in range(max(5, args.iters)):
         state, (total, host, out) = iteration(state, frame(i + 2))
         totals.append(total)
         hosts.append(host)
+    faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults) / len(totals)
     result = {
         "target_size": [ht, wt], "source_size": [hs, ws], "encoder": args.encoder,
         "conv": args.conv,
@@ -313,6 +322,7 @@ def _run(args):
         "max_s": max(totals), "frames_per_s": 1.0 / statistics.median(totals),
         "compile_s": compile_s, "peak_rss_gb": peak_rss_gb(), "peak_device_gb": device_peak_gb(),
         "rss_after_timing_gb": current_rss_gb(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""), "page_faults_per_frame": faults,
         "program": "ours", "times_s": totals, "load_avg": list(os.getloadavg()),
         "breakdown": {"host": statistics.median(hosts)},
     }
@@ -337,11 +347,21 @@ def _run(args):
     return result
 
 
-def _child_env(xla_flags=None):
+def _child_env(xla_flags=None, huge_pages=None):
+    """This process's environment for a child; `huge_pages` True / False: the child's malloc with
+    / without `glibc.malloc.hugetlb=1` (None: as inherited; our program sets it itself, as the
+    command line does, unless CODEPS_JAX_HUGE_PAGES=0)."""
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")]))
     if xla_flags is not None:
         env["XLA_FLAGS"] = xla_flags
+    if huge_pages is True:
+        env = host_memory.with_huge_pages(env)
+    elif huge_pages is False:
+        tunables = [t for t in env.get("GLIBC_TUNABLES", "").split(":")
+                    if t and t.split("=")[0] != host_memory.TUNABLE]
+        env["GLIBC_TUNABLES"] = ":".join(tunables)
+        env[host_memory.SWITCH] = "0"
     return env
 
 
@@ -366,12 +386,19 @@ def compare_programs(args):
         if not sep or not name or name == "ours" or name.startswith("torch"):
             raise SystemExit(f"--variant {spec!r}: expected NAME=XLA_FLAGS with a new NAME")
         programs[name] = (ours, _child_env(flags))
+    if args.ours_without_huge_pages:
+        programs["ours_no_huge_pages"] = (ours, _child_env(huge_pages=False))
+    mallocs = [m for m in args.torch_malloc.split(",") if m]
+    if any(m not in ("default", "huge_pages") for m in mallocs):
+        raise SystemExit(f"--torch-malloc {args.torch_malloc!r}: expected default, huge_pages or both")
     for workload in filter(None, args.torch_workloads.split(",")):
         if workload not in ("release", "lean"):
             raise SystemExit(f"--torch-workloads: {workload!r} is not release or lean")
         cmd = [sys.executable, str(ROOT / "benchmarks" / "torch_reference.py"), *size,
                "--threads", str(args.torch_threads)] + (["--lean"] if workload == "lean" else [])
-        programs[f"torch_{workload}"] = (cmd, _child_env())
+        for malloc in mallocs:
+            name = f"torch_{workload}" + ("_huge_pages" if malloc == "huge_pages" else "")
+            programs[name] = (cmd, _child_env(huge_pages=malloc == "huge_pages"))
     return programs
 
 
@@ -442,4 +469,5 @@ def compare_table(result):
 
 
 if __name__ == "__main__":
+    host_memory.reexec_with_huge_pages()  # as the command line does
     main()

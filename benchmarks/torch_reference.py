@@ -364,7 +364,7 @@ def main(argv=None):
         "max_s": max(times), "times_s": times, "frames_per_s": 1.0 / median,
         "peak_rss_gb": peak_rss_gb(), "encoder_passes": passes[-1], "encoder_images": images[-1],
         "loss_finite": all(map(lambda v: v == v and abs(v) != float("inf"), losses)),
-        "load_avg": list(os.getloadavg()),
+        "load_avg": list(os.getloadavg()), "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),
     }
     print(json.dumps(result, indent=1), flush=True)
     if args.json:

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from codeps_jax import host_memory
+
 pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -177,7 +179,7 @@ def test_compare_torch_alternates_the_programs_and_reports_ratios(tmp_path):
     """adapt_step.py and torch_reference.py's two workloads, alternately, twice each; each run's
     own JSON is kept in `runs`: the torch reference's passes and keys are checked on those."""
     r = _run_script("adapt_step.py", "--compare-torch", *TINY, "--iters", "2", "--repeats", "2",
-                    out=tmp_path / "compare.json")
+                    "--torch-malloc", "default", out=tmp_path / "compare.json")
     names = ["ours", "torch_release", "torch_lean"]
     assert list(r["summary"]) == names and r["repeats"] == 2
     for name in names:
@@ -189,6 +191,11 @@ def test_compare_torch_alternates_the_programs_and_reports_ratios(tmp_path):
         assert r["summary"][name]["peak_rss_gb"] == max(run["peak_rss_gb"] for run in runs)
         assert all(_positive_finite(run["peak_rss_gb"]) for run in runs)
     assert [run["program"] for run in r["runs"]["ours"]] == ["ours", "ours"]
+    # our program re-executes itself with huge-page malloc, as the command line does; torch's
+    # release workload runs with glibc's default, as the release does
+    if host_memory.huge_pages_available():
+        assert all(f"{host_memory.TUNABLE}=1" in run["glibc_tunables"] for run in r["runs"]["ours"])
+    assert all(host_memory.TUNABLE not in run["glibc_tunables"] for run in r["runs"]["torch_release"])
     for workload in ("release", "lean"):
         for t in r["runs"][f"torch_{workload}"]:
             assert t["workload"] == workload and t["threads"] == 2

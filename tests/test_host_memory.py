@@ -1,9 +1,12 @@
 """The process's malloc settings: the huge-page tunable, the re-execution that sets it, and the
 trim after the first compile."""
 
+import argparse
+import importlib.util
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -110,3 +113,27 @@ def test_compile_then_trim_compiles_once_trims_once_and_computes_the_same(monkey
 def test_trim_runs():
     assert isinstance(host_memory.trim(), bool)
 
+
+def test_the_side_by_side_comparison_runs_torch_with_both_mallocs():
+    """benchmarks/adapt_step.py --compare-torch: the release's workload as it runs (glibc's
+    default malloc) and with the tunable our command line sets; ours without it on request."""
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "adapt_step.py"
+    spec = importlib.util.spec_from_file_location("adapt_step_benchmark", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    args = argparse.Namespace(encoder=18, target_size=(32, 64), source_size=(32, 64), iters=2,
+                              conv="auto", variant=[], ours_without_huge_pages=True,
+                              torch_malloc="default,huge_pages", torch_workloads="release,lean",
+                              torch_threads=2)
+    programs = bench.compare_programs(args)
+    assert list(programs) == ["ours", "ours_no_huge_pages", "torch_release",
+                              "torch_release_huge_pages", "torch_lean", "torch_lean_huge_pages"]
+    tunables = {name: env.get("GLIBC_TUNABLES", "") for name, (_, env) in programs.items()}
+    for name in ("torch_release_huge_pages", "torch_lean_huge_pages"):
+        assert f"{TUNABLE}=1" in tunables[name]
+    for name in ("ours_no_huge_pages", "torch_release", "torch_lean"):
+        assert TUNABLE not in tunables[name]
+    assert programs["ours_no_huge_pages"][1][SWITCH] == "0"
+    assert programs["ours"][1].get(SWITCH) != "0"  # ours sets the tunable itself, as the CLI does
+    with pytest.raises(SystemExit, match="--torch-malloc"):
+        bench.compare_programs(argparse.Namespace(**{**vars(args), "torch_malloc": "jemalloc"}))
