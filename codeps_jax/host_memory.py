@@ -4,7 +4,8 @@ XLA:CPU allocates each call's temporaries (about 1.2 GB for the adaptation step 
 96×352) and torch its tensors with `malloc`; glibc serves requests that large with a fresh
 `mmap` and unmaps them on `free`, so every step faults its temporaries in again, 4 KiB page by
 4 KiB page. With the glibc tunable `glibc.malloc.hugetlb=1` (glibc >= 2.35) malloc marks its
-mappings for transparent huge pages: 2 MiB pages, ~500x fewer faults and fewer TLB misses.
+mappings for transparent huge pages: 2 MiB pages (a fresh 64 MiB block: ~550 faults instead
+of 16 384) and fewer TLB misses.
 A tunable is read once, when the process starts, so the command line re-executes itself with it
 (`reexec_with_huge_pages`); `CODEPS_JAX_HUGE_PAGES=0` turns that off. Nothing here changes a
 computed value.
