@@ -358,10 +358,7 @@ def _child_env(xla_flags=None, huge_pages=None):
     if huge_pages is True:
         env = host_memory.with_huge_pages(env)
     elif huge_pages is False:
-        tunables = [t for t in env.get("GLIBC_TUNABLES", "").split(":")
-                    if t and t.split("=")[0] != host_memory.TUNABLE]
-        env["GLIBC_TUNABLES"] = ":".join(tunables)
-        env[host_memory.SWITCH] = "0"
+        env = host_memory.without_huge_pages(env)
     return env
 
 

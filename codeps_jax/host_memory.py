@@ -49,14 +49,25 @@ def huge_pages_available(thp_file: Path = _THP) -> bool:
         return False
 
 
+def _tunables(env: Mapping[str, str]) -> list[str]:
+    """GLIBC_TUNABLES of `env` as a list of "name=value"."""
+    return [t for t in env.get("GLIBC_TUNABLES", "").split(":") if t]
+
+
 def with_huge_pages(env: Mapping[str, str]) -> dict[str, str]:
     """`env` with `glibc.malloc.hugetlb=1` added to GLIBC_TUNABLES (kept as it is if it already
     sets that tunable, to any value)."""
-    out = dict(env)
-    tunables = [t for t in out.get("GLIBC_TUNABLES", "").split(":") if t]
+    out, tunables = dict(env), _tunables(env)
     if not any(t.split("=")[0] == TUNABLE for t in tunables):
         out["GLIBC_TUNABLES"] = ":".join(tunables + [f"{TUNABLE}=1"])
     return out
+
+
+def without_huge_pages(env: Mapping[str, str]) -> dict[str, str]:
+    """`env` for a process on glibc's default malloc: the tunable taken out of GLIBC_TUNABLES and
+    the re-execution switched off."""
+    tunables = [t for t in _tunables(env) if t.split("=")[0] != TUNABLE]
+    return {**env, "GLIBC_TUNABLES": ":".join(tunables), SWITCH: "0"}
 
 
 def wants_reexec(env: Mapping[str, str], available: bool) -> bool:

@@ -34,6 +34,14 @@ def test_with_huge_pages_adds_the_tunable_once(before, after):
     assert with_huge_pages(out) == out
 
 
+def test_without_huge_pages_takes_the_tunable_out_and_switches_the_reexec_off():
+    env = {"GLIBC_TUNABLES": f"glibc.malloc.arena_max=2:{TUNABLE}=1", "HOME": "/x"}
+    out = host_memory.without_huge_pages(env)
+    assert out == {"GLIBC_TUNABLES": "glibc.malloc.arena_max=2", SWITCH: "0", "HOME": "/x"}
+    assert not wants_reexec(out, available=True)
+    assert host_memory.without_huge_pages({})["GLIBC_TUNABLES"] == ""
+
+
 def test_wants_reexec_only_once_and_only_when_on():
     assert wants_reexec({}, available=True)
     assert not wants_reexec(with_huge_pages({}), available=True)  # the re-executed process
