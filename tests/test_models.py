@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import shutil
@@ -18,7 +19,7 @@ from codeps_jax.models.codeps import (MODULES, CoDEPSNet, axis_angle_to_matrix, 
                                       transformation_from_parameters)
 from codeps_jax.models.heads import (resize_bilinear_align_corners, resize_bilinear_half_pixel,
                                      upsample_nearest_2x)
-from codeps_jax.models.resnet import TEST_DEPTH, feature_channels
+from codeps_jax.models.resnet import TEST_DEPTH, feature_channels, running_stats_in_turn
 
 POSE = ("pose_encoder", "pose_head")
 
@@ -373,3 +374,58 @@ def test_checkpoint_errors(small, tmp_path):
     shutil.rmtree(tmp_path / "m" / "model")
     with pytest.raises(CheckpointError, match="model: not found"):
         load_model(tmp_path / "m")
+
+
+def test_running_stats_in_turn_equals_passes_one_after_another():
+    """K side-by-side passes from the same statistics, folded: the statistics the K passes leave
+    when they run in turn (m = 0.9: r_k = 0.9 r_{k-1} + 0.1 u_k)."""
+    rng = np.random.default_rng(3)
+    old = {"bn": {"mean": rng.normal(size=5), "var": rng.uniform(0.5, 2.0, size=5)}}
+    moments = [{"bn": {"mean": rng.normal(size=5), "var": rng.uniform(0.5, 2, size=5)}}
+               for _ in range(3)]
+    side_by_side = jax.tree.map(lambda o, *u: np.stack([0.9 * o + 0.1 * x for x in u]),
+                                old, *moments)
+    expected = old
+    for u in moments:
+        expected = jax.tree.map(lambda r, x: 0.9 * r + 0.1 * x, expected, u)
+    folded = running_stats_in_turn(old, side_by_side)
+    for a, b in zip(jax.tree.leaves(folded), jax.tree.leaves(expected)):
+        np.testing.assert_allclose(a, b, rtol=1e-12)
+
+
+def test_train_mode_poses_equal_the_two_passes_in_turn(small, frames):
+    """Training mode: each pair normalised by its own batch statistics, running statistics updated
+    by (t-1, t) and then (t, t+1), as two plain calls of the flax modules one after the other."""
+    net, variables = small
+    params = {k: variables["params"][k] for k in POSE}
+    rng = np.random.default_rng(4)
+    stats = {"pose_encoder": jax.tree.map(  # away from the initial 0 / 1, so the order shows
+        lambda s: jnp.asarray(rng.uniform(0.5, 1.5, s.shape), jnp.float32),
+        variables["batch_stats"]["pose_encoder"]), "pose_head": {}}
+    frames = [frames[0], frames[1], 0.2 * frames[2]]  # pairs of unlike moments: the order shows
+    x = [(f - jnp.array([0.485, 0.456, 0.406])) / jnp.array([0.229, 0.224, 0.225]) for f in frames]
+
+    def in_turn(p, s, a, b, c, order=(0, 1)):
+        pairs = (jnp.concatenate([a, b], -1), jnp.concatenate([b, c], -1))
+        out, st = [None, None], s["pose_encoder"]
+        for i in order:
+            feats, upd = net.pose_encoder_module.apply(
+                {"params": p["pose_encoder"], "batch_stats": st}, pairs[i], train=True,
+                mutable=["batch_stats"])
+            st = upd["batch_stats"]
+            out[i] = net.pose_module.apply({"params": p["pose_head"]}, feats)
+        return (transformation_from_parameters(*out[0], invert=True),
+                transformation_from_parameters(*out[1])), st
+
+    (to_prev, to_next), new = jax.jit(lambda p, s, a, b, c: net.poses(p, s, a, b, c, train=True))(
+        params, stats, *frames)
+    (ref_prev, ref_next), ref = jax.jit(in_turn)(params, stats, *x)
+    np.testing.assert_allclose(to_prev, ref_prev, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(to_next, ref_next, rtol=1e-4, atol=1e-6)
+    assert jax.tree.structure(new["pose_encoder"]) == jax.tree.structure(ref)
+    for a, b in zip(jax.tree.leaves(new["pose_encoder"]), jax.tree.leaves(ref)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    # (t, t+1) first would leave other running statistics
+    _, reversed_order = jax.jit(functools.partial(in_turn, order=(1, 0)))(params, stats, *x)
+    assert not np.allclose(reversed_order["bn1"]["mean"], new["pose_encoder"]["bn1"]["mean"],
+                           rtol=1e-3, atol=1e-4)

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from codeps_jax.models.heads import DepthHead, InstanceHead, PoseHead, SemanticHead
-from codeps_jax.models.resnet import ResNet
+from codeps_jax.models.resnet import ResNet, running_stats_in_turn
 
 MODULES = ("encoder", "pose_encoder", "depth_head", "pose_head", "semantic_head", "instance_head")
 
@@ -305,9 +305,10 @@ class CoDEPSNet:
         """Camera motion t -> t-1 and t -> t+1 (release ordering).
 
         (t-1, t) is fed and the result inverted for t -> t-1; (t, t+1) is fed for t -> t+1. In
-        training mode the two pairs run one after the other, so BatchNorm normalises each pair
-        with its own batch statistics and the pose encoder's running statistics are updated
-        twice, as in the release.
+        training mode BatchNorm normalises each pair with its own batch statistics and the pose
+        encoder's running statistics are updated twice, pair (t-1, t) first, as the release's two
+        passes do; the two pairs run as one vmapped pass (one trace and one compiled copy of the
+        encoder instead of two, the same values).
 
         Args:
           params, batch_stats: {"pose_encoder": ..., "pose_head": ...} (pose_head has no BN).
@@ -327,20 +328,19 @@ class CoDEPSNet:
         stats = batch_stats["pose_encoder"]
         encoder = functools.partial(self._apply_bn, self.pose_encoder_module,
                                     params["pose_encoder"])
+        b = prev.shape[0]
         if train:
-            feats_prev, stats = encoder(stats, pair_prev, train=True)
-            feats_next, stats = encoder(stats, pair_next, train=True)
+            feats, passes = jax.vmap(lambda x: encoder(stats, x, train=True))(
+                jnp.stack([pair_prev, pair_next]))
+            feats = tuple(f.reshape((2 * b,) + f.shape[2:]) for f in feats)
+            stats = running_stats_in_turn(stats, passes)
         else:
-            # With running statistics the pairs are independent: one call on both (half the
-            # compile time and one launch instead of two), same result as two calls.
+            # With running statistics the pairs are independent: one call on both.
             feats, _ = encoder(stats, jnp.concatenate([pair_prev, pair_next], 0), train=False)
-            b = prev.shape[0]
-            feats_prev = tuple(f[:b] for f in feats)
-            feats_next = tuple(f[b:] for f in feats)
-        head = {"params": params["pose_head"]}
-        to_prev = transformation_from_parameters(*self.pose_module.apply(head, feats_prev),
-                                                 invert=True)
-        to_next = transformation_from_parameters(*self.pose_module.apply(head, feats_next))
+        head = {"params": params["pose_head"]}  # no BatchNorm: both pairs in one call
+        axis_angle, translation = self.pose_module.apply(head, feats)
+        to_prev = transformation_from_parameters(axis_angle[:b], translation[:b], invert=True)
+        to_next = transformation_from_parameters(axis_angle[b:], translation[b:])
         return (to_prev, to_next), {**batch_stats, "pose_encoder": stats}
 
     @staticmethod

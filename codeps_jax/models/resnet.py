@@ -57,9 +57,33 @@ def _conv(features: int, kernel: int, stride: int, name: str) -> nn.Conv:
                 kernel_init=_kaiming_fan_out, name=name)
 
 
+# PyTorch momentum 0.1 == Flax momentum 0.9 (weight of the old running value).
+BN_MOMENTUM = 0.9
+
+
 def _bn(train: bool, name: str) -> nn.BatchNorm:
-    # PyTorch momentum 0.1 == Flax momentum 0.9 (weight of the old running value).
-    return nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5, name=name)
+    return nn.BatchNorm(use_running_average=not train, momentum=BN_MOMENTUM, epsilon=1e-5,
+                        name=name)
+
+
+def running_stats_in_turn(old, new):
+    """The running statistics that K training-mode passes leave when they run one after another,
+    from the K passes run side by side (under `jax.vmap`) from the same `old` statistics.
+
+    Pass k alone gives new[k] = m * old + (1 - m) * u_k (u_k its batch moments, m = BN_MOMENTUM);
+    in turn, r_k = m * r_{k-1} + (1 - m) * u_k = m * r_{k-1} + new[k] - m * old, from r_0 = old.
+
+    Args:
+      old: tree of the running statistics [...]; new: the same tree with a leading [K, ...] axis.
+    Returns:
+      tree like `old`.
+    """
+    def fold(o, n):
+        r = n[0]
+        for k in range(1, n.shape[0]):
+            r = BN_MOMENTUM * r + (n[k] - BN_MOMENTUM * o)
+        return r
+    return jax.tree.map(fold, old, new)
 
 
 class BasicBlock(nn.Module):
