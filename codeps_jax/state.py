@@ -98,3 +98,20 @@ def all_finite(*trees) -> jax.Array:
 def select_tree(pred: jax.Array, on_true, on_false):
     """Leafwise `where(pred, a, b)`: keeps static shapes where a `cond` would also do."""
     return jax.tree.map(lambda a, b: jnp.where(pred, a, b), on_true, on_false)
+
+
+def update_if(accepted: jax.Array, update, kept):
+    """`update()` when `accepted`, else `kept` (a tree of the same structure), as one `lax.cond`.
+
+    The guard of a step's parameter, moment and statistics updates. Leafwise `where`s
+    (`select_tree`) compute the same values, but as one more kernel per leaf after the `accepted`
+    reduction over every gradient: the adaptation step's update of its 118 trained leaves (ResNet-18 pose network
+    and heads, Adam, EMA), jitted alone on the 2-core CPU, compiles in 18.4 s and runs in 200 ms
+    that way, in 3.9 s and 70 ms as one cond (benchmarks/README.md).
+
+    Args:
+      accepted: bool [].
+      update: () -> tree, the updated values (traced only inside the accepted branch).
+      kept: tree like `update()`'s, the values to keep.
+    """
+    return jax.lax.cond(accepted, update, lambda: kept)

@@ -26,7 +26,8 @@ from codeps_jax.config import (AdaptConfig, ColorJitterConfig, EvalConfig, Losse
                                MixingConfig, PhotometricConfig, PretrainConfig)
 from codeps_jax.geometry import Intrinsics
 from codeps_jax.models.codeps import CoDEPSNet, normalize_imagenet, pooled_features
-from codeps_jax.state import TrainState, all_finite, ema_update, select_tree, trainable_subtree
+from codeps_jax.state import (TrainState, all_finite, ema_update, select_tree, trainable_subtree,
+                              update_if)
 
 # ------------------------------------------------------------------------------------- helpers
 
@@ -438,24 +439,30 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
     tp = trainable_subtree(p0, trainable)
     grads, (terms, new_stats, magnitude, gated) = jax.grad(loss_fn, has_aux=True)(tp)
     accepted = all_finite(terms["loss"], grads)
-    updates, opt_state = tx.update(grads, state.opt_state, tp)
-    new_params = {**p0, **optax.apply_updates(tp, updates)}
-    new_batch_stats = {**stats0, **new_stats}
     # A module neither trained nor averaged is the student's, unchanged: the EMA model keeps its
     # copy (create_train_state made it; no step changes either) instead of copying it again.
     kept = {m: ema[m] for m in ema if m not in trainable and m not in adapt.ema.modules}
-    new_ema = ema_update(ema, {m: p for m, p in new_params.items() if m not in kept},
-                         alpha=adapt.ema.alpha, modules=adapt.ema.modules)
+
+    def update():
+        updates, opt_state = tx.update(grads, state.opt_state, tp)
+        new_tp = optax.apply_updates(tp, updates)
+        new_ema = ema_update(ema, {m: p for m, p in {**p0, **new_tp}.items() if m not in kept},
+                             alpha=adapt.ema.alpha, modules=adapt.ema.modules)
+        return new_tp, new_ema, new_stats, opt_state
+
+    new_tp, new_ema, new_stats, opt_state = update_if(
+        accepted, update, (tp, {m: ema[m] for m in ema if m not in kept},
+                           {m: stats0[m] for m in new_stats}, state.opt_state))
 
     add = accepted & ~gated & jnp.isfinite(magnitude)
     slot = state.motion_count % state.motion_window.shape[0]
     window = jnp.where(add, state.motion_window.at[slot].set(magnitude), state.motion_window)
     new_state = state.replace(
         step=state.step + 1,
-        params=select_tree(accepted, new_params, p0),
-        ema_params={**select_tree(accepted, new_ema, {m: ema[m] for m in new_ema}), **kept},
-        batch_stats=select_tree(accepted, new_batch_stats, stats0),
-        opt_state=select_tree(accepted, opt_state, state.opt_state),
+        params={**p0, **new_tp},
+        ema_params={**new_ema, **kept},
+        batch_stats={**stats0, **new_stats},
+        opt_state=opt_state,
         motion_window=window,
         motion_count=state.motion_count + add.astype(jnp.int32),
         rejected=state.rejected + (~accepted).astype(jnp.int32),
@@ -548,14 +555,20 @@ def _source_update(state: TrainState, tx: optax.GradientTransformation, loss_fn)
     a non-finite loss or gradient leaves the state as it was (counted in `rejected`)."""
     grads, (terms, new_stats) = jax.grad(loss_fn, has_aux=True)(state.params)
     accepted = all_finite(terms["loss"], grads)
-    updates, opt_state = tx.update(grads, state.opt_state, state.params)
-    new_params = optax.apply_updates(state.params, updates)
+
+    def update():
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        new_params = optax.apply_updates(state.params, updates)
+        return new_params, new_params, new_stats, opt_state
+
+    params, ema_params, batch_stats, opt_state = update_if(
+        accepted, update, (state.params, state.ema_params, state.batch_stats, state.opt_state))
     new_state = state.replace(
         step=state.step + 1,
-        params=select_tree(accepted, new_params, state.params),
-        ema_params=select_tree(accepted, new_params, state.ema_params),
-        batch_stats=select_tree(accepted, new_stats, state.batch_stats),
-        opt_state=select_tree(accepted, opt_state, state.opt_state),
+        params=params,
+        ema_params=ema_params,
+        batch_stats=batch_stats,
+        opt_state=opt_state,
         rejected=state.rejected + (~accepted).astype(jnp.int32),
     )
     return new_state, dict(terms, accepted=accepted)

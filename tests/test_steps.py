@@ -23,7 +23,7 @@ from codeps_jax.config import (AdaptConfig, ColorJitterConfig, EmaConfig, EvalCo
                                MixingConfig, PhotometricConfig, PretrainConfig, PretrainWeights)
 from codeps_jax.models.codeps import CoDEPSNet
 from codeps_jax.models.resnet import TEST_DEPTH
-from codeps_jax.state import create_train_state, ema_update, make_optimizer
+from codeps_jax.state import create_train_state, ema_update, make_optimizer, update_if
 
 HT, WT, HS, WS = 32, 96, 32, 64
 K_T = np.array([37.0, 37.0, 47.5, 20.0], np.float32)
@@ -152,6 +152,28 @@ def test_ema_update_closed_form_per_module():
     out = ema_update(ema, params, alpha=0.75, modules=("semantic_head",))
     np.testing.assert_allclose(out["semantic_head"]["w"], 0.25)
     np.testing.assert_allclose(out["depth_head"]["w"], 2.0)
+
+
+@pytest.mark.parametrize("accepted", [True, False])
+def test_update_if_is_the_update_or_the_kept_tree(accepted):
+    """The step's guard: the whole new tree when accepted, the kept one bit for bit when not,
+    under jit with the kept tree donated (as the steps donate their state)."""
+    rng = np.random.default_rng(3)
+    kept = {"w": jnp.asarray(rng.normal(size=(4, 5)), jnp.float32),
+            "count": jnp.asarray(7, jnp.int32)}
+    grads = {"w": jnp.asarray(rng.normal(size=(4, 5)), jnp.float32)}
+    expect_new = {"w": np.asarray(kept["w"]) - 0.5 * np.asarray(grads["w"]), "count": 8}
+    expect_kept = jax.tree.map(np.asarray, kept)
+    guarded = jax.jit(lambda acc, tree, g: update_if(
+        acc, lambda: {"w": tree["w"] - 0.5 * g["w"], "count": tree["count"] + 1}, tree),
+        donate_argnums=1)
+    out = guarded(jnp.asarray(accepted), kept, grads)
+    if accepted:
+        np.testing.assert_allclose(np.asarray(out["w"]), expect_new["w"], rtol=1e-6)
+    else:
+        np.testing.assert_array_equal(np.asarray(out["w"]), expect_kept["w"])
+    expect = expect_new if accepted else expect_kept
+    assert int(out["count"]) == int(expect["count"]) and out["count"].dtype == jnp.int32
 
 
 def test_pseudo_labels_void_exactly_the_unconfident_pixels():
@@ -426,6 +448,37 @@ def test_adaptation_losses_and_mixes_see_the_images_the_release_uses(monkeypatch
     np.testing.assert_array_equal(references, np.stack([batch["online"][1], batch["target"][0, 1]]))
     np.testing.assert_allclose(targets, np.stack([online[0, 1], replay[0, 1]]), atol=1e-6)
     assert np.abs(targets[1] - _float(batch["target"][0, 1])).max() > 0.05  # jitter did act
+
+
+def test_pretraining_rejects_a_non_finite_update_and_keeps_the_state():
+    """The pretraining step's guard (one cond, as the adaptation step's): a NaN in the batch
+    leaves parameters, EMA copy, batch statistics and moments as they were, and is counted; a
+    clean batch then updates them."""
+    net, tx = _BatchStatNet(), make_optimizer(1e-3)
+    b = 2
+    rng = np.random.default_rng(11)
+    zeros = np.zeros((b, HS, WS), np.float32)
+    batch = {"frames": _frames(rng, b, HS, WS), "k": np.tile(K_S, (b, 1)),
+             "semantic": np.zeros((b, HS, WS), np.uint8), "semantic_weights": np.ones_like(zeros),
+             "center": zeros[..., None], "center_weights": zeros,
+             "offset": np.zeros((b, HS, WS, 2), np.float32), "offset_weights": zeros}
+    step = jax.jit(functools.partial(steps.pretrain_step, net=net, tx=tx,
+                                     pretrain=PretrainConfig(flip=False), loss=LossesConfig()))
+    state = _fixed_state(tx, _BatchStatNet.STATS, batch_stat=True)
+    state, _ = step(state, batch)
+    before = jax.device_get(state)
+    bad = dict(batch, k=np.full((b, 4), np.nan, np.float32))
+    state, terms = step(state, bad)
+    assert not bool(terms["accepted"])
+    assert int(state.rejected) == 1 and int(state.step) == int(before.step) + 1
+    for name in ("params", "ema_params", "batch_stats", "opt_state"):
+        for x, y in zip(jax.tree.leaves(getattr(before, name)), jax.tree.leaves(getattr(state, name))):
+            np.testing.assert_array_equal(x, np.asarray(y), err_msg=name)
+    state, terms = step(state, batch)
+    assert bool(terms["accepted"]) and int(state.rejected) == 1
+    moved = [not np.array_equal(x, np.asarray(y)) for x, y in
+             zip(jax.tree.leaves(before.params), jax.tree.leaves(state.params))]
+    assert any(moved)
 
 
 @pytest.mark.parametrize("jittered_targets", [True, pytest.param(False, marks=pytest.mark.slow)])
