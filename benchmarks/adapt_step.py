@@ -42,7 +42,7 @@ from codeps_jax.data.sample import Sample
 from codeps_jax.models.codeps import CoDEPSNet
 from codeps_jax.models.conv import IMPLEMENTATIONS, conv_implementation
 from codeps_jax.evaluation import ProtocolMetrics
-from codeps_jax.batches import assemble_batch, make_target_buffer, source_spec
+from codeps_jax.batches import assemble_batch, batch_spec, make_target_buffer, source_spec
 from codeps_jax.buffers import SourceBuffer
 from codeps_jax.state import create_train_state, make_optimizer
 
@@ -265,25 +265,33 @@ def main(argv=None):
         return _run(args)
 
 
-def adapt_setup(encoder: int, source_hw: tuple[int, int]):
+def adapt_setup(encoder: int, source_hw: tuple[int, int], with_state: bool = True):
     """(net, variables, config, tx, state) of the timed adaptation: the default config, the given
-    encoder with a ResNet-18 pose network, random weights (values do not change the cost)."""
+    encoder with a ResNet-18 pose network, random weights (values do not change the cost).
+    Without `with_state`, `state` is the function that makes it from the variables."""
     net = CoDEPSNet(encoder_depth=encoder, pose_encoder_depth=18)
     variables = net.init(jax.random.PRNGKey(0), source_hw)
     config = Config()
     tx = make_optimizer(1e-4)
-    state = create_train_state(variables, tx=tx, trainable=config.adapt.trainable.modules(),
-                               key=jax.random.PRNGKey(1))
-    return net, variables, config, tx, state
+    new_state = lambda v: create_train_state(v, tx=tx, trainable=config.adapt.trainable.modules(),
+                                             key=jax.random.PRNGKey(1))
+    return net, variables, config, tx, new_state(variables) if with_state else new_state
 
 
 def _run(args):
     (ht, wt), (hs, ws) = args.target_size, args.source_size
     rng = np.random.default_rng(0)
-    net, variables, config, tx, state = adapt_setup(args.encoder, (hs, ws))
-    # as the online loop runs it: the first call compiles, hands the compiler's memory back, runs
+    net, variables, config, tx, new_state = adapt_setup(args.encoder, (hs, ws), with_state=False)
+    # as the online loop runs it: the step compiles from the shapes of state and batch before
+    # either exists, hands the compiler's memory back, then the state and the buffers are made
     step = host_memory.compile_then_trim(
         steps.make_adapt_step(net, tx, config.adapt, config.losses, config.eval))
+    t = time.perf_counter()
+    step.compile_ahead(jax.eval_shape(new_state, variables),
+                       {k: jax.ShapeDtypeStruct(shape, dtype) for k, (shape, dtype)
+                        in batch_spec(config, (ht, wt), (hs, ws)).items()})
+    ahead_s = time.perf_counter() - t
+    state = new_state(variables)
 
     source = SourceBuffer(source_spec((hs, ws)), 8, seed=0)
     for _ in range(8):
@@ -318,7 +326,7 @@ def _run(args):
 
     t = time.perf_counter()
     state, (_, _, out) = iteration(state, frame(0))
-    compile_s = time.perf_counter() - t
+    compile_s = ahead_s + time.perf_counter() - t
     state, _ = iteration(state, frame(1))  # second warm-up: the target slots start to fill
     totals, hosts = [], []
     faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
@@ -334,7 +342,7 @@ def _run(args):
         "cpu_count": os.cpu_count(), "jax": jax.__version__, "commit": commit(),
         "iters": len(totals), "median_s": statistics.median(totals), "min_s": min(totals),
         "max_s": max(totals), "frames_per_s": 1.0 / statistics.median(totals),
-        "compile_s": compile_s, "peak_rss_gb": peak_rss_gb(), "peak_device_gb": device_peak_gb(),
+        "compile_s": compile_s, "compile_ahead_s": ahead_s, "peak_rss_gb": peak_rss_gb(), "peak_device_gb": device_peak_gb(),
         "rss_after_timing_gb": current_rss_gb(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""), "page_faults_per_frame": faults,
         "program": "ours", "times_s": totals, "load_avg": list(os.getloadavg()),

@@ -95,6 +95,20 @@ def target_item(sample: Sample, hw: tuple[int, int], config: Config) -> dict:
     return {"frames": buffered.frames, "intrinsics": intrinsics_array(buffered)}
 
 
+def batch_spec(config: Config, target_hw: tuple[int, int], source_hw: tuple[int, int]) -> dict:
+    """{name: (shape, dtype)} of every batch `assemble_batch` gives for online frames of size
+    `target_hw` and source items of size `source_hw` (the step compiles from these before the
+    first batch, the train state or the source buffer exist)."""
+    nt, ns = config.adapt.batch.target_replay, config.adapt.batch.source_replay
+    (ht, wt), (hs, ws) = target_hw, source_hw if ns else (1, 1)
+    return {"online": ((3, ht, wt, 3), np.uint8), "online_k": ((4,), np.float32),
+            "target": ((nt, 3, ht, wt, 3), np.uint8), "target_k": ((nt, 4), np.float32),
+            "target_valid": ((nt,), np.float32),
+            "source": ((ns, 3, hs, ws, 3) if ns else (0, 1, 1, 1, 3), np.uint8),
+            "source_k": ((ns, 4), np.float32), "source_semantic": ((ns, hs, ws), np.uint8),
+            "source_weights": ((ns, hs, ws), np.float32)}
+
+
 def assemble_batch(sample: Sample, target_buffer: TargetBuffer, source_buffer: SourceBuffer,
                    config: Config) -> dict:
     """One fixed-shape numpy batch.

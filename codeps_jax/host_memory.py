@@ -99,17 +99,26 @@ def compile_then_trim(jitted: Any) -> Callable:
     """`jitted` (a `jax.jit` function) whose first call compiles it ahead (`lower().compile()`,
     which fills jax's caches: the call after it neither traces nor compiles again), `trim`s, then
     runs: the compiler's freed memory is gone before the program's arrays are allocated. Later
-    calls go straight to `jitted`; `.lower` is `jitted`'s."""
+    calls go straight to `jitted`; `.lower` is `jitted`'s.
+
+    `.compile_ahead(*shapes)` does the compile and the trim earlier, from the arguments' shapes
+    alone (`jax.ShapeDtypeStruct` trees, no sharding: the calls' arguments are placed by jax
+    as these are): called before the arguments exist, the compiler's working set is not on
+    top of them. The first call then neither traces nor compiles."""
     compiled_once = False
+
+    def compile_ahead(*args, **kwargs) -> None:
+        nonlocal compiled_once
+        jitted.lower(*args, **kwargs).compile()
+        trim()
+        compiled_once = True
 
     @functools.wraps(jitted)
     def call(*args, **kwargs):
-        nonlocal compiled_once
         if not compiled_once:
-            jitted.lower(*args, **kwargs).compile()
-            trim()
-            compiled_once = True
+            compile_ahead(*args, **kwargs)
         return jitted(*args, **kwargs)
 
     call.lower = jitted.lower
+    call.compile_ahead = compile_ahead
     return call

@@ -99,6 +99,7 @@ class _Run:
       schedule: which frames get an update (None without updates); clock: the asynchronous
         mode's time; frame_predict: the jitted prediction of an online frame (with its pose).
       timing: seconds of this process's predictions and updates, the asynchronous mode's lags.
+      steps_ahead: {stage index: its update step}, compiled before the state existed.
     """
 
     config: Config
@@ -128,6 +129,7 @@ class _Run:
     frame_predict: Callable | None = None
     timing: dict = dataclasses.field(default_factory=lambda: {
         "prediction_s": [], "update_s": [], "lag_s": [], "displaced": 0})
+    steps_ahead: dict = dataclasses.field(default_factory=dict)
 
 
 def _stages(config: Config) -> tuple[StageConfig, ...]:
@@ -165,8 +167,10 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
     if stream is not None and len(stages) > 1:
         raise UserError("--stream replaces the target of a single-stage run; the config has stages")
     streams = _open_streams(config, stages, target, stream, max_frames)
+    ckpt_root = out_dir / "checkpoints"
     run = _start_run(config, net, variables, method or config.method, stages, streams, source,
-                     out_dir / "checkpoints", batching)
+                     ckpt_root, batching,
+                     compile_ahead=not (resume and latest_run(ckpt_root) is not None))
     run.clock = clock or asynchronous.RealClock()
     if resume:
         _restore(run)
@@ -207,25 +211,37 @@ def _open_streams(config: Config, stages: tuple[StageConfig, ...], target, strea
 
 def _start_run(config: Config, net: CoDEPSNet, variables: dict, method: str,
                stages: tuple[StageConfig, ...], streams: list[_StageStream], source,
-               ckpt_root: Path, batching: Any = batches) -> _Run:
+               ckpt_root: Path, batching: Any = batches, compile_ahead: bool = False) -> _Run:
     """The run at its first frame: a fresh train state, the source buffer filled, the target
-    buffer (at the first stage's size) empty."""
+    buffer (at the first stage's size) empty. With `compile_ahead` (and a `batching` that has
+    `batch_spec`) the first stage's update step is compiled before the state and the source
+    buffer exist, from their shapes: the compiler's working set (~3 GB at ResNet-101) is then not
+    on top of them, and the first frame does not wait for the compile."""
     hw_buffer = streams[0].hw
     predict_fn = make_predict(net, config)
-    initial = jax.tree.map(jnp.copy, variables)
     tx = make_optimizer(config.adapt.lr)
+    new_state = lambda v: create_train_state(v, tx=tx, trainable=config.adapt.trainable.modules(),
+                                             key=jax.random.PRNGKey(config.seed),
+                                             motion_window=config.adapt.motion_gate.window)
+    hw_s, steps_ahead = (1, 1), {}
+    if config.adapt.updates and config.adapt.batch.source_replay:
+        source = source if source is not None else open_data(config.source, config.cache_dir)
+        hw_s = config.source.hw or first_hw(source)
+        check_size(hw_s, "source")
+    if config.adapt.updates and compile_ahead and hasattr(batching, "batch_spec"):
+        log.info("compiling the update step (%dx%d target, %dx%d source)", *hw_buffer, *hw_s)
+        step = _stage_step(config, net, tx, stages[0])
+        batch = {k: jax.ShapeDtypeStruct(shape, dtype)
+                 for k, (shape, dtype) in batching.batch_spec(config, hw_buffer, hw_s).items()}
+        step.compile_ahead(jax.eval_shape(new_state, variables), batch)
+        steps_ahead[0] = step
     # the step donates its state: the state gets buffers of its own, so that the caller's
     # `variables` outlive the run (the demo's ablations adapt the same model again)
-    state = create_train_state(jax.tree.map(jnp.copy, variables), tx=tx,
-                               trainable=config.adapt.trainable.modules(),
-                               key=jax.random.PRNGKey(config.seed),
-                               motion_window=config.adapt.motion_gate.window)
+    state = new_state(jax.tree.map(jnp.copy, variables))
+    initial = jax.tree.map(jnp.copy, variables)
     source_buffer = target_buffer = schedule = None
     if config.adapt.updates:
         if config.adapt.batch.source_replay:
-            source = source if source is not None else open_data(config.source, config.cache_dir)
-            hw_s = config.source.hw or first_hw(source)
-            check_size(hw_s, "source")
             source_buffer = build_source_buffer(config, source, hw_s)
         target_buffer = batching.make_target_buffer(config, hw_buffer,
                                                     int(_feature_dim(net, variables, hw_buffer)))
@@ -239,7 +255,7 @@ def _start_run(config: Config, net: CoDEPSNet, variables: dict, method: str,
                 p1=new_metrics(), ckpt_root=ckpt_root, n_frames=sum(t.frames for t in streams),
                 offsets=np.cumsum([0] + [t.adapt_frames for t in streams]),  # global frame tags
                 batching=batching, schedule=schedule,
-                frame_predict=make_frame_predict(net, config))
+                frame_predict=make_frame_predict(net, config), steps_ahead=steps_ahead)
 
 
 def _restore(run: _Run) -> None:
@@ -287,10 +303,21 @@ def _host_state(run: _Run, stage: int, frame: int) -> dict:
     return host
 
 
+def _stage_step(config: Config, net: CoDEPSNet, tx: optax.GradientTransformation,
+                stage: StageConfig) -> Callable:
+    """The update step of one stage (its own EMA alpha); the state is not donated in the
+    asynchronous mode."""
+    stage_adapt = dataclasses.replace(
+        config.adapt, ema=dataclasses.replace(config.adapt.ema, alpha=stage.ema_alpha))
+    return make_update_step(net, tx, stage_adapt, config.losses, config.eval,
+                            donate=not config.adapt.asynchronous)
+
+
 def make_update_step(net: CoDEPSNet, tx: optax.GradientTransformation, adapt: AdaptConfig,
                      losses: LossesConfig, post: EvalConfig, *, donate: bool = True) -> Callable:
     """The jitted adaptation step; its first call compiles and hands the compiler's freed memory
-    back before it runs (`host_memory.compile_then_trim`). `donate=False` where another thread
+    back before it runs (`host_memory.compile_then_trim`; `.compile_ahead(state shapes, batch
+    shapes)` does that before the arguments exist). `donate=False` where another thread
     may still read the state it replaces (the asynchronous mode's predictions): a donated state's
     buffers are gone."""
     if donate:
@@ -324,12 +351,9 @@ def _adapt_stage(run: _Run, tb: report.TensorBoardLogger, signals: _CaughtSignal
     config, method, n_stages = run.config, run.method, len(run.stages)
     ds, n_total, n_adapt, hw_t = run.streams[run.stage_index]
     stage = run.stages[run.stage_index]
-    stage_adapt = dataclasses.replace(
-        config.adapt, ema=dataclasses.replace(config.adapt.ema, alpha=stage.ema_alpha))
     asynchronous_updates = config.adapt.updates and config.adapt.asynchronous
-    step_fn = (make_update_step(run.net, run.tx, stage_adapt, config.losses, config.eval,
-                                donate=not asynchronous_updates)
-               if config.adapt.updates else None)
+    step_fn = (run.steps_ahead.pop(run.stage_index, None)
+               or _stage_step(config, run.net, run.tx, stage)) if config.adapt.updates else None
     bar = tqdm(total=n_adapt, initial=run.position, desc=f"{method}: adapt"
                + (f" (stage {run.stage_index + 1}/{n_stages})" if n_stages > 1 else ""),
                dynamic_ncols=True, disable=not show_progress)

@@ -65,6 +65,8 @@ class Fakes:
         self.signal_at = signal_at
         self.block = threading.Event() if block_first_update else None
         self.threads: set[str] = set()
+        self.ahead: list[tuple] = []  # the shapes each update step was compiled from, ahead
+        self.called: list[tuple] = []  # the shapes of the arguments of its first call
 
     def outputs(self, frame_t, v):
         level = float(np.mean(np.asarray(frame_t)))
@@ -104,6 +106,8 @@ class Fakes:
                                  batch_stats=jax.tree.map(full, state.batch_stats))
 
         def step(state, batch):
+            if not self.called:
+                self.called.append(_shapes((state, batch)))
             if self.block is not None and not self.stepped:
                 assert self.block.wait(60)
             self.stepped.append(int(round(float(np.mean(batch["online"][1])) // 10)))
@@ -114,7 +118,13 @@ class Fakes:
             out = {k: v[0] if k in ("depth", "semantic", "panoptic", "features") else v
                    for k, v in out.items()}
             return relabel(state), out
+
+        step.compile_ahead = lambda *shapes: self.ahead.append(shapes)
         return step
+
+
+def _shapes(tree):
+    return jax.tree.map(lambda x: (tuple(x.shape), np.dtype(x.dtype)), tree)
 
 
 MODULES = ("encoder", "pose_encoder", "depth_head", "pose_head", "semantic_head", "instance_head")
@@ -168,6 +178,19 @@ def test_every_k_updates_every_kth_frame_and_predicts_the_others(model, tmp_path
     assert timing["prediction_ms"] > 0 and timing["update_ms"] > 0
 
 
+@pytest.mark.parametrize("mode", ["synchronous", "asynchronous"])
+def test_the_update_step_compiles_ahead_from_the_shapes_of_its_calls(model, tmp_path,
+                                                                      monkeypatch, mode):
+    """A fresh run compiles its step once, before the train state exists (from shapes alone),
+    from exactly the shapes and dtypes of the state and batch of its first call."""
+    fakes = Fakes()
+    _adapt(model, tmp_path, fakes, monkeypatch, f"adapt.asynchronous={mode == 'asynchronous'}")
+    assert len(fakes.ahead) == 1 and fakes.stepped
+    shapes = fakes.ahead[0]
+    assert all(isinstance(x, jax.ShapeDtypeStruct) for x in jax.tree.leaves(shapes))
+    assert _shapes(shapes) == fakes.called[0]
+
+
 def test_the_default_schedule_adds_nothing_to_metrics_and_curve(model, tmp_path, monkeypatch):
     fakes = Fakes()
     m = _adapt(model, tmp_path, fakes, monkeypatch)
@@ -191,6 +214,7 @@ def test_adaptive_resumed_after_sigterm_equals_uninterrupted(model, tmp_path, mo
     assert not (tmp_path / "b" / "metrics.json").exists()  # synchronous: as before
     resumed = Fakes()
     _adapt(model, tmp_path / "b", resumed, monkeypatch, *over, resume=True)
+    assert resumed.ahead == []  # the restored stage's step compiles on its first call
     assert [f for f, _ in resumed.seen] == list(range(6, N_ADAPT))
     for name in ("metrics.json", "curve.jsonl"):
         assert (tmp_path / "a" / name).read_text() == (tmp_path / "b" / name).read_text(), name

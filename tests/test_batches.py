@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from codeps_jax.batches import assemble_batch, make_target_buffer, source_spec, target_spec
+from codeps_jax.batches import (assemble_batch, batch_spec, make_target_buffer, source_spec,
+                                target_spec)
 from codeps_jax.buffers import SourceBuffer, item_nbytes
 from codeps_jax.config import from_dict
 from codeps_jax.data.sample import Sample
@@ -44,6 +45,25 @@ def test_batch_has_fixed_shapes_and_zero_weight_slots_while_the_buffer_fills():
         target.maybe_add({"frames": sample.frames, "intrinsics": np.asarray(sample.intrinsics, np.float32)},
                          rng.normal(size=8))
     assert batch["source"].shape == (2, 3, 32, 64, 3) and batch["source_weights"].dtype == np.float32
+
+
+@pytest.mark.parametrize("replay", [{}, {"target_replay": 0}, {"source_replay": 0, "mixed": 0},
+                                    {"target_replay": 3, "source_replay": 1, "mixed": 1}])
+def test_batch_spec_is_what_assemble_batch_gives(replay):
+    """The shapes the step compiles from ahead of the first batch: every key, shape and dtype of
+    the batches, with the target buffer empty and filled."""
+    rng = np.random.default_rng(5)
+    config = from_dict({"replay_buffer": {"target_size": 4}, "adapt": {"batch": replay}})
+    target = make_target_buffer(config, (32, 96), feature_dim=8)
+    source = random_source(rng)
+    spec = {k: (tuple(shape), np.dtype(dtype)) for k, (shape, dtype)
+            in batch_spec(config, (32, 96), (32, 64)).items()}
+    for _ in range(3):
+        sample = _sample(rng)
+        batch = assemble_batch(sample, target, source, config)
+        assert {k: (v.shape, v.dtype) for k, v in batch.items()} == spec
+        target.maybe_add({"frames": sample.frames, "intrinsics": np.asarray(sample.intrinsics, np.float32)},
+                         rng.normal(size=8))
 
 
 def test_one_stored_target_frame_fills_both_replay_slots():

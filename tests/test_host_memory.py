@@ -3,6 +3,7 @@ trim after the first compile."""
 
 import argparse
 import importlib.util
+import logging
 import os
 import subprocess
 import sys
@@ -116,6 +117,32 @@ def test_compile_then_trim_compiles_once_trims_once_and_computes_the_same(monkey
         np.testing.assert_allclose(step(jnp.ones(5), y), expected, rtol=1e-6)
         assert (len(traces), len(trims)) == (1, 1), i  # no second trace after lower().compile()
     assert step.lower == jitted.lower and step.__name__ == "f"
+
+
+def test_compile_ahead_from_shapes_then_calls_neither_trace_nor_compile(monkeypatch, caplog):
+    """The step compiled from its arguments' shapes before they exist (a donated state included):
+    the calls afterwards reuse that program, and compute what the plain jitted function does."""
+    traces, trims = [], []
+    monkeypatch.setattr(host_memory, "trim", lambda: trims.append(1) or True)
+
+    def ahead_step(state, batch):
+        traces.append(1)
+        return {"w": state["w"] + batch["x"].astype(jnp.float32).sum(), "n": state["n"] + 1}
+
+    step = host_memory.compile_then_trim(jax.jit(ahead_step, donate_argnums=(0,)))
+    make_state = lambda: {"w": jnp.arange(3.0), "n": jnp.zeros((), jnp.int32)}
+    batch = {"x": np.full((2, 4), 3, np.uint8)}
+    compiles = lambda: sum("Compiling jit(ahead_step)" in r.getMessage() for r in caplog.records)
+    with caplog.at_level(logging.DEBUG, logger="jax"), jax.log_compiles(True):
+        step.compile_ahead(jax.eval_shape(make_state),
+                           {"x": jax.ShapeDtypeStruct(batch["x"].shape, batch["x"].dtype)})
+        assert (len(traces), len(trims), compiles()) == (1, 1, 1)
+        state = make_state()
+        for _ in range(3):
+            state = step(state, batch)
+        assert (len(traces), len(trims), compiles()) == (1, 1, 1)
+    np.testing.assert_allclose(state["w"], np.arange(3.0) + 3 * 24.0)
+    assert int(state["n"]) == 3
 
 
 def test_trim_runs():
