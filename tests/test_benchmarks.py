@@ -32,10 +32,10 @@ ADAPT_KEYS = {"target_size", "source_size", "encoder", "device", "median_s", "mi
 class _Benchmarks:
     """Benchmark subprocesses, started once for the module and waited for by the tests.
 
-    pretrain.py runs beside the adapt_step.py -> scaling.py chain (it compiles other programs);
-    scaling.py starts after adapt_step.py, whose compiled step at the same tiny size it then
-    loads from the persistent compilation cache (conftest.py sets JAX_COMPILATION_CACHE_DIR,
-    which the subprocesses inherit).
+    pretrain.py runs in the background while the tests before its own run the other scripts in
+    the foreground; scaling.py's first point loads the compare test's compiled step from the
+    persistent compilation cache (conftest.py sets JAX_COMPILATION_CACHE_DIR, which the
+    subprocesses inherit).
     """
 
     def __init__(self, out: Path):
@@ -73,8 +73,6 @@ def bench(tmp_path_factory):
     b = _Benchmarks(tmp_path_factory.mktemp("benchmarks"))
     b.start("pretrain", "--encoder", "18", "--size", "32,64", "--batch", "2", "--iters", "2",
             "--devices", "1,2")
-    b.start("adapt_step", "--encoder", "18", "--target-size", "32,64", "--source-size", "32,64",
-            "--iters", "5", "--no-breakdown")
     yield b
     b.stop()
 
@@ -83,8 +81,8 @@ def _positive_finite(value) -> bool:
     return isinstance(value, (int, float)) and math.isfinite(value) and value > 0
 
 
-def test_adapt_step_writes_the_promised_keys(bench):
-    r = bench.result("adapt_step")
+def _assert_adapt_step_keys(r):
+    """adapt_step.py's JSON at the TINY sizes has the promised keys, positive and ordered."""
     assert ADAPT_KEYS <= set(r), ADAPT_KEYS - set(r)
     assert r["target_size"] == [32, 64] and r["source_size"] == [32, 64] and r["encoder"] == 18
     assert isinstance(r["device"], str) and r["device"]
@@ -95,11 +93,64 @@ def test_adapt_step_writes_the_promised_keys(bench):
     assert _positive_finite(r["breakdown"]["host"])
 
 
+def _run_script(name, *args, out):
+    proc = subprocess.run([sys.executable, str(BENCH / name), *args, "--json", str(out)],
+                          cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=TIMEOUT_S)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    return json.loads(out.read_text())
+
+
+# the sizes of the scaling test's first point: it loads this step from the persistent cache
+TINY = ("--encoder", "18", "--target-size", "32,64", "--source-size", "32,64")
+
+
+def test_compare_torch_alternates_the_programs_and_reports_ratios(tmp_path):
+    """adapt_step.py and torch_reference.py's two workloads, alternately, twice each; each run's
+    own JSON is kept in `runs`: adapt_step.py's keys and the torch reference's passes and keys
+    are checked on those."""
+    r = _run_script("adapt_step.py", "--compare-torch", *TINY, "--iters", "2", "--repeats", "2",
+                    "--torch-malloc", "default", out=tmp_path / "compare.json")
+    names = ["ours", "torch_release", "torch_lean"]
+    assert list(r["summary"]) == names and r["repeats"] == 2
+    for name in names:
+        runs = r["runs"][name]
+        assert len(runs) == 2
+        medians = [run["median_s"] for run in runs]
+        assert r["summary"][name]["medians_s"] == medians
+        assert r["summary"][name]["median_s"] == pytest.approx(statistics.median(medians))
+        assert r["summary"][name]["peak_rss_gb"] == max(run["peak_rss_gb"] for run in runs)
+        assert all(_positive_finite(run["peak_rss_gb"]) for run in runs)
+    assert [run["program"] for run in r["runs"]["ours"]] == ["ours", "ours"]
+    for run in r["runs"]["ours"]:
+        _assert_adapt_step_keys(run)
+    # our program re-executes itself with huge-page malloc, as the command line does; torch's
+    # release workload runs with glibc's default, as the release does
+    if host_memory.huge_pages_available():
+        assert all(f"{host_memory.TUNABLE}=1" in run["glibc_tunables"] for run in r["runs"]["ours"])
+    assert all(host_memory.TUNABLE not in run["glibc_tunables"] for run in r["runs"]["torch_release"])
+    for workload in ("release", "lean"):
+        for t in r["runs"][f"torch_{workload}"]:
+            assert t["workload"] == workload and t["threads"] == 2
+            assert (t["target_size"], t["source_size"], t["encoder"]) == ([32, 64], [32, 64], 18)
+            # release: 3 evaluations (1 + 2 + 2 images) + 4 triplets x 3 frames (1 + 2 + 2 + 3
+            # images) + the mixed pair; lean: one pass at each size over the 7 images the losses use
+            assert (t["encoder_passes"], t["encoder_images"]) == ((2, 7) if workload == "lean" else (16, 31))
+            assert t["iters"] == 2 and len(t["times_s"]) == 2 and t["loss_finite"] is True
+            for key in ("median_s", "min_s", "max_s", "peak_rss_gb"):
+                assert _positive_finite(t[key]), (key, t[key])
+            assert t["min_s"] <= t["median_s"] <= t["max_s"]
+    for torch_name in names[1:]:
+        ratio = r["ratios"][f"{torch_name}/ours"]
+        t, o = r["summary"][torch_name], r["summary"]["ours"]
+        assert ratio["speed"] == pytest.approx(t["median_s"] / o["median_s"])
+        assert ratio["rss"] == pytest.approx(o["peak_rss_gb"] / t["peak_rss_gb"])
+
+
 def test_scaling_runs_every_sweep_and_plots_it(bench):
-    bench.wait("adapt_step")  # its compiled step serves the image sweep's first size
     plots = bench.out / "plots"
-    # The image sweep's 32x64 point is adapt_step's program; 64x64 and the replay sweep's 0:0
-    # are the only new compiles (the replay sweep's 2:2 point is the image sweep's first).
+    # The image sweep's 32x64 point is the compare test's program (run before this one, in the
+    # persistent cache); 64x64 and the replay sweep's 0:0 are the only new compiles (the replay
+    # sweep's 2:2 point is the image sweep's first).
     bench.start("scaling", "--encoder", "18", "--image-sizes", "32,64;64,64",
                 "--replay-counts", "2:2,0:0", "--capacities", "50,100", "--offers", "3",
                 "--dataset-sizes", "100,200", "--source-capacity", "10", "--iters", "2",
@@ -162,56 +213,6 @@ def test_photometric_floor_ranks_the_truth_first_and_scores_a_checkpoint(tmp_pat
     assert set(row) == {"abs_rel", "depth_to_true", "translation_to_true", "pred_depth_pred_pose",
                         "pred_depth_scaled_true_pose", "true_depth_pred_pose"}
     assert all(_positive_finite(v) for v in row.values()), row
-
-
-def _run_script(name, *args, out):
-    proc = subprocess.run([sys.executable, str(BENCH / name), *args, "--json", str(out)],
-                          cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=TIMEOUT_S)
-    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
-    return json.loads(out.read_text())
-
-
-# the sizes of the adapt_step test above: its compiled step is in the persistent cache
-TINY = ("--encoder", "18", "--target-size", "32,64", "--source-size", "32,64")
-
-
-def test_compare_torch_alternates_the_programs_and_reports_ratios(tmp_path):
-    """adapt_step.py and torch_reference.py's two workloads, alternately, twice each; each run's
-    own JSON is kept in `runs`: the torch reference's passes and keys are checked on those."""
-    r = _run_script("adapt_step.py", "--compare-torch", *TINY, "--iters", "2", "--repeats", "2",
-                    "--torch-malloc", "default", out=tmp_path / "compare.json")
-    names = ["ours", "torch_release", "torch_lean"]
-    assert list(r["summary"]) == names and r["repeats"] == 2
-    for name in names:
-        runs = r["runs"][name]
-        assert len(runs) == 2
-        medians = [run["median_s"] for run in runs]
-        assert r["summary"][name]["medians_s"] == medians
-        assert r["summary"][name]["median_s"] == pytest.approx(statistics.median(medians))
-        assert r["summary"][name]["peak_rss_gb"] == max(run["peak_rss_gb"] for run in runs)
-        assert all(_positive_finite(run["peak_rss_gb"]) for run in runs)
-    assert [run["program"] for run in r["runs"]["ours"]] == ["ours", "ours"]
-    # our program re-executes itself with huge-page malloc, as the command line does; torch's
-    # release workload runs with glibc's default, as the release does
-    if host_memory.huge_pages_available():
-        assert all(f"{host_memory.TUNABLE}=1" in run["glibc_tunables"] for run in r["runs"]["ours"])
-    assert all(host_memory.TUNABLE not in run["glibc_tunables"] for run in r["runs"]["torch_release"])
-    for workload in ("release", "lean"):
-        for t in r["runs"][f"torch_{workload}"]:
-            assert t["workload"] == workload and t["threads"] == 2
-            assert (t["target_size"], t["source_size"], t["encoder"]) == ([32, 64], [32, 64], 18)
-            # release: 3 evaluations (1 + 2 + 2 images) + 4 triplets x 3 frames (1 + 2 + 2 + 3
-            # images) + the mixed pair; lean: one pass at each size over the 7 images the losses use
-            assert (t["encoder_passes"], t["encoder_images"]) == ((2, 7) if workload == "lean" else (16, 31))
-            assert t["iters"] == 2 and len(t["times_s"]) == 2 and t["loss_finite"] is True
-            for key in ("median_s", "min_s", "max_s", "peak_rss_gb"):
-                assert _positive_finite(t[key]), (key, t[key])
-            assert t["min_s"] <= t["median_s"] <= t["max_s"]
-    for torch_name in names[1:]:
-        ratio = r["ratios"][f"{torch_name}/ours"]
-        t, o = r["summary"][torch_name], r["summary"]["ours"]
-        assert ratio["speed"] == pytest.approx(t["median_s"] / o["median_s"])
-        assert ratio["rss"] == pytest.approx(o["peak_rss_gb"] / t["peak_rss_gb"])
 
 
 def test_conv_grads_times_both_lowerings_and_checks_their_gradients(bench):
