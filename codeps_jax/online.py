@@ -153,9 +153,9 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
     SIGINT). Returns the metrics object. `clock` times the asynchronous mode's arrivals
     (default: the wall clock).
 
-    `batching` provides `make_target_buffer`, `target_item` and `assemble_batch` with the
-    signatures of codeps_jax.batches (the default, the method): a hook for experiments that store
-    more of each frame and hand the step more (experiments/ground_truth_mixing.py).
+    `batching` provides `make_target_buffer`, `target_item`, `assemble_batch` and `batch_spec`
+    with the signatures of codeps_jax.batches (the default, the method): a hook for experiments
+    that store more of each frame and hand the step more (experiments/ground_truth_mixing.py).
 
     The timings (prediction and update medians, the asynchronous mode's lags) go to timing.json,
     never to metrics.json, which stays a deterministic function of the run in the synchronous
@@ -213,8 +213,8 @@ def _start_run(config: Config, net: CoDEPSNet, variables: dict, method: str,
                stages: tuple[StageConfig, ...], streams: list[_StageStream], source,
                ckpt_root: Path, batching: Any = batches, compile_ahead: bool = False) -> _Run:
     """The run at its first frame: a fresh train state, the source buffer filled, the target
-    buffer (at the first stage's size) empty. With `compile_ahead` (and a `batching` that has
-    `batch_spec`) the first stage's update step is compiled before the state and the source
+    buffer (at the first stage's size) empty. With `compile_ahead` the first stage's update step
+    is compiled (from `batching.batch_spec`) before the state and the source
     buffer exist, from their shapes: the compiler's working set (~3 GB at ResNet-101) is then not
     on top of them, and the first frame does not wait for the compile."""
     hw_buffer = streams[0].hw
@@ -228,7 +228,7 @@ def _start_run(config: Config, net: CoDEPSNet, variables: dict, method: str,
         source = source if source is not None else open_data(config.source, config.cache_dir)
         hw_s = config.source.hw or first_hw(source)
         check_size(hw_s, "source")
-    if config.adapt.updates and compile_ahead and hasattr(batching, "batch_spec"):
+    if config.adapt.updates and compile_ahead:
         log.info("compiling the update step (%dx%d target, %dx%d source)", *hw_buffer, *hw_s)
         step = _stage_step(config, net, tx, stages[0])
         batch = {k: jax.ShapeDtypeStruct(shape, dtype)

@@ -72,6 +72,13 @@ class GroundTruthMixing:
                 "semantic": _labels(resize_sample(sample, hw))}
 
     @staticmethod
+    def batch_spec(config: Config, target_hw: tuple[int, int], source_hw: tuple[int, int]) -> dict:
+        """The method's {name: (shape, dtype)} plus `mix_target_labels` (see `assemble_batch`)."""
+        rows = min(2, 1 + config.adapt.batch.target_replay)
+        return {**batches.batch_spec(config, target_hw, source_hw),
+                "mix_target_labels": ((rows, *target_hw), np.uint8)}
+
+    @staticmethod
     def assemble_batch(sample: Sample, target_buffer: TargetBuffer, source_buffer,
                        config: Config) -> dict:
         """The method's batch (the same draws) plus `mix_target_labels` uint8

@@ -63,6 +63,23 @@ def test_batches_carry_the_labels_of_the_frames_the_mixes_paste():
     np.testing.assert_array_equal(batch["mix_target_labels"], second.semantic[None])
 
 
+@pytest.mark.parametrize("target_replay", [2, 0])
+def test_the_batch_spec_is_what_the_batches_are(target_replay):
+    """The shapes the online loop compiles the step from ahead of the first batch: the
+    diagnostic's batches, with the target buffer empty and filled, key for key."""
+    config = from_dict({"replay_buffer": {"target_size": 3},
+                        "adapt": {"batch": {"target_replay": target_replay}}})
+    rng = np.random.default_rng(6)
+    target, source = GT.make_target_buffer(config, (32, 96), 4), random_source(rng)
+    spec = {k: (tuple(shape), np.dtype(dtype))
+            for k, (shape, dtype) in GT.batch_spec(config, (32, 96), (32, 64)).items()}
+    for _ in range(3):
+        sample = _labelled(rng)
+        batch = GT.assemble_batch(sample, target, source, config)
+        assert {k: (v.shape, v.dtype) for k, v in batch.items()} == spec
+        target.maybe_add(GT.target_item(sample, (32, 96), config), rng.normal(size=4))
+
+
 def test_the_rest_of_the_batch_is_the_methods_with_the_same_draws():
     """Apart from the labels, the diagnostic's batches are the method's, frame by frame (the same
     buffer draws from the same seeds); the method's batches carry no labels, its buffer keeps
