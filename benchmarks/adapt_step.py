@@ -42,7 +42,8 @@ from codeps_jax.data.sample import Sample
 from codeps_jax.models.codeps import CoDEPSNet
 from codeps_jax.models.conv import IMPLEMENTATIONS, conv_implementation
 from codeps_jax.evaluation import ProtocolMetrics
-from codeps_jax.batches import assemble_batch, batch_spec, make_target_buffer, source_spec
+from codeps_jax.batches import (abstract_batch, assemble_batch, batch_spec, make_target_buffer,
+                                source_spec)
 from codeps_jax.buffers import SourceBuffer
 from codeps_jax.state import create_train_state, make_optimizer
 
@@ -288,8 +289,7 @@ def _run(args):
         steps.make_adapt_step(net, tx, config.adapt, config.losses, config.eval))
     t = time.perf_counter()
     step.compile_ahead(jax.eval_shape(new_state, variables),
-                       {k: jax.ShapeDtypeStruct(shape, dtype) for k, (shape, dtype)
-                        in batch_spec(config, (ht, wt), (hs, ws)).items()})
+                       abstract_batch(batch_spec(config, (ht, wt), (hs, ws))))
     ahead_s = time.perf_counter() - t
     state = new_state(variables)
 

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 
 from adapt_step import adapt_setup, commit, parse_hw, write_json
 from codeps_jax import steps
-from codeps_jax.batches import batch_spec
+from codeps_jax.batches import abstract_batch, batch_spec
 from codeps_jax.models import conv
 
 VARIANTS = ("none", "remat_photometric", "remat_pose", "wgrad_rows")
@@ -129,8 +129,7 @@ def main(argv=None):
     net, variables, config, tx, new_state = adapt_setup(args.encoder, args.source_size,
                                                         with_state=False)
     step = steps.make_adapt_step(net, tx, config.adapt, config.losses, config.eval)
-    batch = {k: jax.ShapeDtypeStruct(shape, dtype) for k, (shape, dtype)
-             in batch_spec(config, args.target_size, args.source_size).items()}
+    batch = abstract_batch(batch_spec(config, args.target_size, args.source_size))
     lowered = step.lower(jax.eval_shape(new_state, variables), batch)
     with tempfile.TemporaryDirectory() as dump:
         compiled = lowered.compile(compiler_options={

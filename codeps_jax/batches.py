@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 from typing import Any
 
+import jax
 import numpy as np
 from tqdm import tqdm
 
@@ -107,6 +108,12 @@ def batch_spec(config: Config, target_hw: tuple[int, int], source_hw: tuple[int,
             "source": ((ns, 3, hs, ws, 3) if ns else (0, 1, 1, 1, 3), np.uint8),
             "source_k": ((ns, 4), np.float32), "source_semantic": ((ns, hs, ws), np.uint8),
             "source_weights": ((ns, hs, ws), np.float32)}
+
+
+def abstract_batch(spec: dict) -> dict:
+    """A `batch_spec` ({name: (shape, dtype)}) as {name: jax.ShapeDtypeStruct}: the batch argument
+    a step compiles from ahead of the first batch (`host_memory.compile_then_trim`)."""
+    return {k: jax.ShapeDtypeStruct(shape, dtype) for k, (shape, dtype) in spec.items()}
 
 
 def assemble_batch(sample: Sample, target_buffer: TargetBuffer, source_buffer: SourceBuffer,

@@ -231,8 +231,7 @@ def _start_run(config: Config, net: CoDEPSNet, variables: dict, method: str,
     if config.adapt.updates and compile_ahead:
         log.info("compiling the update step (%dx%d target, %dx%d source)", *hw_buffer, *hw_s)
         step = _stage_step(config, net, tx, stages[0])
-        batch = {k: jax.ShapeDtypeStruct(shape, dtype)
-                 for k, (shape, dtype) in batching.batch_spec(config, hw_buffer, hw_s).items()}
+        batch = batches.abstract_batch(batching.batch_spec(config, hw_buffer, hw_s))
         step.compile_ahead(jax.eval_shape(new_state, variables), batch)
         steps_ahead[0] = step
     # the step donates its state: the state gets buffers of its own, so that the caller's

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from codeps_jax.batches import (assemble_batch, batch_spec, make_target_buffer, source_spec,
-                                target_spec)
+from codeps_jax.batches import (abstract_batch, assemble_batch, batch_spec, make_target_buffer,
+                                source_spec, target_spec)
 from codeps_jax.buffers import SourceBuffer, item_nbytes
 from codeps_jax.config import from_dict
 from codeps_jax.data.sample import Sample
@@ -56,8 +56,8 @@ def test_batch_spec_is_what_assemble_batch_gives(replay):
     config = from_dict({"replay_buffer": {"target_size": 4}, "adapt": {"batch": replay}})
     target = make_target_buffer(config, (32, 96), feature_dim=8)
     source = random_source(rng)
-    spec = {k: (tuple(shape), np.dtype(dtype)) for k, (shape, dtype)
-            in batch_spec(config, (32, 96), (32, 64)).items()}
+    spec = {k: (s.shape, s.dtype)
+            for k, s in abstract_batch(batch_spec(config, (32, 96), (32, 64))).items()}
     for _ in range(3):
         sample = _sample(rng)
         batch = assemble_batch(sample, target, source, config)
