@@ -8,7 +8,8 @@ XLA's dumps of the step's module on, into a temporary folder, and reports
 `memory_analysis()` (arguments: the train state; temporaries: one block per call) and the buffers
 live at the peak of XLA's schedule (its live-range dump), grouped by the `op_name` of the
 instruction that defines them (`jvp(...)`: the forward, `transpose(jvp(...))`: the backward).
-Nothing runs.
+Nothing runs. The persistent compilation cache is off in this process: an executable loaded from
+it is not compiled, so XLA would write no dump.
 
 `--variant` compiles the step with one of the restructurings tried against the peak instead (none
 of them is the project's code): `remat_photometric` wraps the photometric and smoothness terms
@@ -125,6 +126,7 @@ def main(argv=None):
     ap.add_argument("--top", type=int, default=15, help="groups and buffers listed")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
+    jax.config.update("jax_enable_compilation_cache", False)
     apply_variant(args.variant)
     net, variables, config, tx, new_state = adapt_setup(args.encoder, args.source_size,
                                                         with_state=False)
