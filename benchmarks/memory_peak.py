@@ -78,6 +78,21 @@ def peak_buffers(dump_dir: Path | str, module: str) -> dict:
             "buffers": buffers}
 
 
+def no_compilation_cache() -> None:
+    """Turns the persistent compilation cache off in this process; call it before the first
+    compile (jax decides once per process whether it uses the cache). An executable loaded from
+    the cache is not compiled, so XLA would write no dump for `compile_dumped`."""
+    jax.config.update("jax_enable_compilation_cache", False)
+
+
+def compile_dumped(lowered, dump_dir: Path | str, module_re: str):
+    """`lowered.compile()` with XLA's text dumps (HLO after each pass, buffer assignment, live
+    ranges) of the modules matching `module_re` written into `dump_dir`."""
+    return lowered.compile(compiler_options={
+        "xla_dump_to": str(dump_dir), "xla_dump_hlo_as_text": True,
+        "xla_dump_hlo_module_re": module_re})
+
+
 def by_op(buffers, depth: int = 3) -> list[tuple[str, int]]:
     """[(op_name's first `depth` components past the jit(...) prefix, bytes)], largest first;
     the parameters (the step's arguments: the train state and the batch) are one group,
@@ -126,7 +141,7 @@ def main(argv=None):
     ap.add_argument("--top", type=int, default=15, help="groups and buffers listed")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
-    jax.config.update("jax_enable_compilation_cache", False)
+    no_compilation_cache()
     apply_variant(args.variant)
     net, variables, config, tx, new_state = adapt_setup(args.encoder, args.source_size,
                                                         with_state=False)
@@ -134,9 +149,7 @@ def main(argv=None):
     batch = abstract_batch(batch_spec(config, args.target_size, args.source_size))
     lowered = step.lower(jax.eval_shape(new_state, variables), batch)
     with tempfile.TemporaryDirectory() as dump:
-        compiled = lowered.compile(compiler_options={
-            "xla_dump_to": dump, "xla_dump_hlo_as_text": True,
-            "xla_dump_hlo_module_re": ".*adapt_step.*"})
+        compiled = compile_dumped(lowered, dump, ".*adapt_step.*")
         peak = peak_buffers(dump, "jit_adapt_step")
     m = compiled.memory_analysis()
     gb = lambda b: round(b / 1e9, 4)

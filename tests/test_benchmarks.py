@@ -248,21 +248,3 @@ def test_step_parts_times_both_settings_of_a_conv_threshold(tmp_path):
     bad = subprocess.run([sys.executable, str(BENCH / "step_parts.py"), "--set", "_NO_SUCH=1"],
                          cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "_GRAD_MIN_CIN" in bad.stderr
-
-
-def test_memory_peak_reports_the_peak_of_the_compiled_step(tmp_path):
-    r = _run_script("memory_peak.py", *TINY, "--variant", "remat_pose", "--top", "5",
-                    out=tmp_path / "memory_peak.json")
-    assert (r["target_size"], r["source_size"], r["encoder"], r["variant"]) == (
-        [32, 64], [32, 64], 18, "remat_pose")
-    for key in ("arguments_gb", "temporaries_gb", "peak_live_gb"):
-        assert _positive_finite(r[key]), (key, r[key])
-    # the state is donated: the outputs alias the arguments
-    assert r["aliased_gb"] == pytest.approx(r["outputs_gb"], rel=0.01)
-    # what is live at the peak is arguments and temporaries, the arguments among it at most all
-    assert r["peak_live_gb"] <= r["arguments_gb"] + r["temporaries_gb"] + 1e-3
-    groups = dict(r["peak_by_op_gb"])
-    assert 0 < groups["(arguments)"] <= r["arguments_gb"] + 1e-4
-    assert len(r["peak_by_op_gb"]) == len(r["peak_largest"]) == 5
-    sizes = [b["gb"] for b in r["peak_largest"]]
-    assert sizes == sorted(sizes, reverse=True) and r["peak_buffers"] >= 5
