@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from codeps_jax import host_memory, steps
+from codeps_jax import host_memory, program_cache, steps
 from codeps_jax.classes import NUM_CLASSES
 from codeps_jax.config import Config
 from codeps_jax.data.sample import Sample
@@ -239,6 +239,9 @@ def main(argv=None):
     ap.add_argument("--no-breakdown", action="store_true")
     ap.add_argument("--conv", choices=IMPLEMENTATIONS, default="auto",
                     help="convolution lowering (auto: im2col on the CPU where it is faster, else XLA's kernels)")
+    ap.add_argument("--program-cache", action="store_true",
+                    help="keep the lowered step beside the persistent compilation cache, as the "
+                         "command line does: a warm start neither traces nor lowers it")
     ap.add_argument("--json", default=None)
     ap.add_argument("--profile", default=None, metavar="DIR",
                     help="after the timing, trace 2 frames into DIR (jax.profiler) and add the "
@@ -285,8 +288,16 @@ def _run(args):
     net, variables, config, tx, new_state = adapt_setup(args.encoder, (hs, ws), with_state=False)
     # as the online loop runs it: the step compiles from the shapes of state and batch before
     # either exists, hands the compiler's memory back, then the state and the buffers are made
-    step = host_memory.compile_then_trim(
-        steps.make_adapt_step(net, tx, config.adapt, config.losses, config.eval))
+    jitted = steps.make_adapt_step(net, tx, config.adapt, config.losses, config.eval)
+    if args.program_cache:  # as the command line keeps it (codeps_jax.program_cache)
+        folder = program_cache.default_folder()
+        if folder is None:
+            raise SystemExit("--program-cache needs the persistent compilation cache "
+                             "(JAX_COMPILATION_CACHE_DIR)")
+        jitted = program_cache.CachedStep(
+            jitted, f"benchmarks/adapt_step.py net={net!r} adapt={config.adapt!r} "
+            f"losses={config.losses!r} eval={config.eval!r}", folder, donate=True)
+    step = host_memory.compile_then_trim(jitted)
     t = time.perf_counter()
     step.compile_ahead(jax.eval_shape(new_state, variables),
                        abstract_batch(batch_spec(config, (ht, wt), (hs, ws))))
@@ -342,7 +353,8 @@ def _run(args):
         "cpu_count": os.cpu_count(), "jax": jax.__version__, "commit": commit(),
         "iters": len(totals), "median_s": statistics.median(totals), "min_s": min(totals),
         "max_s": max(totals), "frames_per_s": 1.0 / statistics.median(totals),
-        "compile_s": compile_s, "compile_ahead_s": ahead_s, "peak_rss_gb": peak_rss_gb(), "peak_device_gb": device_peak_gb(),
+        "compile_s": compile_s, "compile_ahead_s": ahead_s,
+        "program_loaded": getattr(jitted, "loaded", None), "peak_rss_gb": peak_rss_gb(), "peak_device_gb": device_peak_gb(),
         "rss_after_timing_gb": current_rss_gb(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""), "page_faults_per_frame": faults,
         "program": "ours", "times_s": totals, "load_avg": list(os.getloadavg()),

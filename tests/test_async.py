@@ -97,7 +97,7 @@ class Fakes:
     def predict(self, net, config):
         return lambda params, stats, images: self.outputs(images[0], 0.0)
 
-    def update_step(self, net, tx, adapt, losses, post, *, donate=True):
+    def update_step(self, net, tx, adapt, losses, post, *, donate=True, **_):
         @jax.jit
         def relabel(state):
             v = (state.step + 1).astype(jnp.float32)
