@@ -1,4 +1,4 @@
-"""The update step's lowered program kept on disk, so that a warm start neither traces nor lowers it.
+"""The update step's lowered program kept on disk: a warm start neither traces nor lowers it.
 
 XLA's persistent compilation cache keeps the compiled executable, keyed by the lowered program;
 to look it up jax must first trace and lower the step, ~15 s of Python at ResNet-101. This
@@ -19,7 +19,6 @@ import logging
 import os
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import jax
 
@@ -31,7 +30,8 @@ FOLDER = "codeps_jax_programs"  # inside the persistent compilation cache's fold
 _PACKAGE = Path(__file__).resolve().parent
 # jax settings a trace reads (dtypes, precision, random numbers)
 _JAX_SETTINGS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_default_prng_impl",
-                 "jax_numpy_dtype_promotion", "jax_numpy_rank_promotion", "jax_threefry_partitionable")
+                 "jax_numpy_dtype_promotion", "jax_numpy_rank_promotion",
+                 "jax_threefry_partitionable")
 
 
 @functools.lru_cache(maxsize=1)

@@ -9,7 +9,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-import pytest
 
 from codeps_jax import host_memory, program_cache
 from codeps_jax.models.conv import conv_implementation
