@@ -41,6 +41,7 @@ from codeps_jax.config import Config
 from codeps_jax.data.sample import Sample
 from codeps_jax.models.codeps import CoDEPSNet
 from codeps_jax.models.conv import IMPLEMENTATIONS, conv_implementation
+from codeps_jax.online import make_update_step
 from codeps_jax.evaluation import ProtocolMetrics
 from codeps_jax.batches import (abstract_batch, assemble_batch, batch_spec, make_target_buffer,
                                 source_spec)
@@ -276,7 +277,7 @@ def adapt_setup(encoder: int, source_hw: tuple[int, int], with_state: bool = Tru
     net = CoDEPSNet(encoder_depth=encoder, pose_encoder_depth=18)
     variables = net.init(jax.random.PRNGKey(0), source_hw)
     config = Config()
-    tx = make_optimizer(1e-4)
+    tx = make_optimizer(config.adapt.lr)  # 1e-4, as the command line makes it
     new_state = lambda v: create_train_state(v, tx=tx, trainable=config.adapt.trainable.modules(),
                                              key=jax.random.PRNGKey(1))
     return net, variables, config, tx, new_state(variables) if with_state else new_state
@@ -288,16 +289,14 @@ def _run(args):
     net, variables, config, tx, new_state = adapt_setup(args.encoder, (hs, ws), with_state=False)
     # as the online loop runs it: the step compiles from the shapes of state and batch before
     # either exists, hands the compiler's memory back, then the state and the buffers are made
-    jitted = steps.make_adapt_step(net, tx, config.adapt, config.losses, config.eval)
+    folder = None
     if args.program_cache:  # as the command line keeps it (codeps_jax.program_cache)
         folder = program_cache.default_folder()
         if folder is None:
             raise SystemExit("--program-cache needs the persistent compilation cache "
                              "(JAX_COMPILATION_CACHE_DIR)")
-        jitted = program_cache.CachedStep(
-            jitted, f"benchmarks/adapt_step.py net={net!r} adapt={config.adapt!r} "
-            f"losses={config.losses!r} eval={config.eval!r}", folder, donate=True)
-    step = host_memory.compile_then_trim(jitted)
+    step = make_update_step(net, tx, config.adapt, config.losses, config.eval,
+                            program_folder=folder)
     t = time.perf_counter()
     step.compile_ahead(jax.eval_shape(new_state, variables),
                        abstract_batch(batch_spec(config, (ht, wt), (hs, ws))))
@@ -354,7 +353,7 @@ def _run(args):
         "iters": len(totals), "median_s": statistics.median(totals), "min_s": min(totals),
         "max_s": max(totals), "frames_per_s": 1.0 / statistics.median(totals),
         "compile_s": compile_s, "compile_ahead_s": ahead_s,
-        "program_loaded": getattr(jitted, "loaded", None), "peak_rss_gb": peak_rss_gb(), "peak_device_gb": device_peak_gb(),
+        "program_loaded": getattr(step.__wrapped__, "loaded", None), "peak_rss_gb": peak_rss_gb(), "peak_device_gb": device_peak_gb(),
         "rss_after_timing_gb": current_rss_gb(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""), "page_faults_per_frame": faults,
         "program": "ours", "times_s": totals, "load_avg": list(os.getloadavg()),

@@ -308,31 +308,30 @@ def _stage_step(config: Config, net: CoDEPSNet, tx: optax.GradientTransformation
     asynchronous mode."""
     stage_adapt = dataclasses.replace(
         config.adapt, ema=dataclasses.replace(config.adapt.ema, alpha=stage.ema_alpha))
-    donate = not config.adapt.asynchronous
-    # what the trace reads besides the arguments and the code (`tx` is make_optimizer(adapt.lr))
-    description = (f"adapt_step net={net!r} adapt={stage_adapt!r} losses={config.losses!r} "
-                   f"eval={config.eval!r} donate={donate}")
-    return make_update_step(net, tx, stage_adapt, config.losses, config.eval, donate=donate,
-                            program_folder=program_cache.default_folder(),
-                            description=description)
+    return make_update_step(net, tx, stage_adapt, config.losses, config.eval,
+                            donate=not config.adapt.asynchronous,
+                            program_folder=program_cache.default_folder())
 
 
 def make_update_step(net: CoDEPSNet, tx: optax.GradientTransformation, adapt: AdaptConfig,
                      losses: LossesConfig, post: EvalConfig, *, donate: bool = True,
-                     program_folder: Path | None = None, description: str = "") -> Callable:
+                     program_folder: Path | None = None) -> Callable:
     """The jitted adaptation step; its first call compiles and hands the compiler's freed memory
     back before it runs (`host_memory.compile_then_trim`; `.compile_ahead(state shapes, batch
     shapes)` does that before the arguments exist). `donate=False` where another thread
     may still read the state it replaces (the asynchronous mode's predictions): a donated state's
     buffers are gone. With a `program_folder` (single process) the lowered step is kept there
-    (`program_cache.CachedStep`, keyed with `description`: what the trace reads besides the
-    arguments and the code) and a warm start does not trace it."""
+    (`program_cache.CachedStep`) and a warm start does not trace it; `tx` must then be
+    `make_optimizer(adapt.lr)`, as everywhere here: the key names the configuration, not `tx`."""
     if donate:
         step = steps.make_adapt_step(net, tx, adapt, losses, post)
     else:
         step = jax.jit(functools.partial(steps.adapt_step, net=net, tx=tx, adapt=adapt,
                                          loss=losses, post=post))
     if program_folder is not None and jax.process_count() == 1:
+        # what the trace reads besides the arguments and the code
+        description = (f"adapt_step net={net!r} adapt={adapt!r} losses={losses!r} "
+                       f"eval={post!r} donate={donate}")
         step = program_cache.CachedStep(step, description, program_folder, donate=donate)
     return host_memory.compile_then_trim(step)
 

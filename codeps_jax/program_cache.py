@@ -87,10 +87,9 @@ class CachedStep:
         self.loaded: bool | None = None
         self._runs: dict[tuple, Callable] = {}
 
-    def _run_for(self, args: tuple) -> Callable | None:
-        """The jitted flat call of the stored program for `args`' tree and shapes; None where the
-        step cannot be exported (then `fn` itself runs)."""
-        leaves, treedef = jax.tree.flatten(args)
+    def _run_for(self, args: tuple, leaves: list, treedef) -> Callable | None:
+        """The jitted flat call of the stored program for `args` (flattened: `leaves`,
+        `treedef`); None where the step cannot be exported (then `fn` itself runs)."""
         signature = (treedef, tuple((tuple(x.shape), str(x.dtype)) for x in leaves))
         if signature not in self._runs:
             state_def = jax.tree.structure(args[0])
@@ -148,23 +147,23 @@ class CachedStep:
         return exported
 
     def lower(self, *args):
-        run = self._run_for(args)
+        leaves, treedef = jax.tree.flatten(args)
+        run = self._run_for(args, leaves, treedef)
         if run is None:
             return self.fn.lower(*args)
         device = _default_device()
-        placed = [jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device)
-                  if getattr(x, "sharding", None) is None else x for x in jax.tree.leaves(args)]
-        return run.lower(*placed)
+        return run.lower(*[jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device)
+                           if getattr(x, "sharding", None) is None else x for x in leaves])
 
     def __call__(self, *args):
-        run = self._run_for(args)
+        leaves, treedef = jax.tree.flatten(args)
+        run = self._run_for(args, leaves, treedef)
         if run is None:
             return self.fn(*args)
         # every argument committed to the default device, as `lower` places them: the exported
         # program's call compiles once per placement (uncommitted, committed), where a jitted
         # function compiles once
         device = _default_device()
-        leaves = [x if isinstance(x, jax.Array) and x.committed else jax.device_put(x, device)
-                  for x in jax.tree.leaves(args)]
-        state_leaves, outputs = run(*leaves)
+        state_leaves, outputs = run(*[x if isinstance(x, jax.Array) and x.committed
+                                      else jax.device_put(x, device) for x in leaves])
         return jax.tree.unflatten(jax.tree.structure(args[0]), state_leaves), outputs
