@@ -224,6 +224,10 @@ class AdaptConfig:
     # false (the release): each source frame matched on its own; true: the three frames of a
     # triplet matched as one stacked image, so they share one mapping and stay consistent.
     match_triplets_jointly: bool = False
+    # Not in the paper: the last this many source-replay samples of each batch are not
+    # histogram-matched (the source rehearsed in its own colours as well as in the target's);
+    # 0: all matched, as in the paper and the release.
+    unmatched_source_replay: int = 0
     adapt_fraction: float = 0.7
     checkpoint_every: int = 50
     keep_checkpoints: int = 2
@@ -320,6 +324,8 @@ class Config:
             ("adapt.adapt_fraction", 0.0 < self.adapt.adapt_fraction <= 1.0),
             ("adapt.batch.source_replay", self.adapt.batch.source_replay >= 0),
             ("adapt.batch.target_replay", self.adapt.batch.target_replay >= 0),
+            ("adapt.unmatched_source_replay",
+             0 <= self.adapt.unmatched_source_replay <= self.adapt.batch.source_replay),
             ("adapt.batch.mixed",
              0 <= self.adapt.batch.mixed <= self.adapt.batch.source_replay),
             ("losses.semantic_loss.top_k", 0.0 < self.losses.semantic_loss.top_k <= 1.0),

@@ -252,6 +252,9 @@ def _adapt_inputs(batch: Mapping[str, jax.Array], k_jit_t: jax.Array, k_jit_s: j
     if ns and adapt.histogram_matching:  # styled like the (un-jittered) online frame t
         source_hm = match_triplets(batch["source"], jnp.broadcast_to(
             batch["online"][1], (ns,) + batch["online"].shape[1:]), adapt.match_triplets_jointly)
+        keep = adapt.unmatched_source_replay  # the last `keep` samples rehearse in own colours
+        if keep:
+            source_hm = jnp.concatenate([source_hm[:ns - keep], batch["source"][ns - keep:]], axis=0)
         source = to_float(source_hm)
     elif ns:
         source = to_float(batch["source"])

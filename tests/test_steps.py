@@ -709,3 +709,30 @@ def test_supervised_pretraining_needs_true_depth_and_motion():
             training_example(sample, config, warm_start=True)
         # the paper's phase after the warm start reads neither
         assert set(training_example(sample, config)) == set(training_example(sample, from_dict({})))
+
+
+@pytest.mark.parametrize("unmatched", [0, 1, 2])
+def test_unmatched_source_replay_keeps_the_last_samples_in_their_own_colours(unmatched):
+    """adapt.unmatched_source_replay = k: the first Ns - k source-replay triplets are the
+    histogram-matched ones (frame by frame to online frame t), the last k the frames as stored;
+    the target side is untouched. No jitter, so the network inputs are the frames themselves."""
+    batch = make_batch(np.random.default_rng(4))
+    no_jitter = ColorJitterConfig(brightness=0.0, contrast=0.0, saturation=0.0, hue=0.0)
+    adapt = AdaptConfig(color_jitter=no_jitter, unmatched_source_replay=unmatched)
+    keys = jax.random.split(jax.random.PRNGKey(0))
+    x = jax.jit(functools.partial(steps._adapt_inputs, adapt=adapt, loss=LossesConfig()))(
+        batch, *keys)
+    refs = np.broadcast_to(batch["online"][1], (2,) + batch["online"].shape[1:])
+    matched = np.asarray(steps.match_triplets(batch["source"], refs))
+    want = np.concatenate([matched[:2 - unmatched], batch["source"][2 - unmatched:]])
+    np.testing.assert_allclose(np.asarray(x.group_s), want / 255.0, atol=1e-6)
+    assert not np.array_equal(matched, batch["source"])  # the matching does change the frames
+    np.testing.assert_allclose(np.asarray(x.group_t[0]), batch["online"] / 255.0, atol=1e-6)
+
+
+def test_unmatched_source_replay_is_at_most_the_source_replay():
+    from codeps_jax.config import ConfigError, load_config
+
+    assert load_config(None, ["adapt.unmatched_source_replay=2"]).adapt.unmatched_source_replay == 2
+    with pytest.raises(ConfigError, match="adapt.unmatched_source_replay"):
+        load_config(None, ["adapt.unmatched_source_replay=3"])
