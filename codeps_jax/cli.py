@@ -20,6 +20,9 @@ log = logging.getLogger("codeps_jax")
 
 EXAMPLES = {
     "demo": "codeps-jax demo --out runs/demo          # render, pretrain, adapt; table + pictures",
+    "study": ("codeps-jax study --seeds 5 --arm codeps --arm online_only --arm "
+              "\"no_hm=adapt.histogram_matching=false adapt.mixing.histogram_matching=false\" "
+              "--out runs/study"),
     "render": "codeps-jax render --domain target --frames 60 --size 64,224 --layout kitti360 --out data/synth",
     "pretrain": ("codeps-jax pretrain --config configs/synthetic_tiny.yaml --out runs/pretrained\n  "
                  "codeps-jax pretrain --config configs/synthetic_tiny.yaml --init runs/pretrained "
@@ -109,6 +112,27 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also run the ablations (the paper's, and no histogram matching)")
     p.add_argument("--config", default=None, help="demo config (default: the packaged synthetic_demo.yaml)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+
+    p = add("study", "Repeated, paired runs: arms x target streams, each paired with only source; "
+                     "95 % intervals of the differences.")
+    p.add_argument("--config", default=None, help="config (default: the packaged synthetic_demo.yaml)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override of the study's config, for every arm (repeatable)")
+    p.add_argument("--arm", dest="arms", action="append", default=[], metavar="SPEC",
+                   help="NAME (codeps, or a shipped ablation: online_only, target_replay, ...) or "
+                        "NAME='KEY=VALUE [KEY=VALUE ...]' (repeatable; only source always runs)")
+    p.add_argument("--seeds", default="5", metavar="N|A,B,...",
+                   help="the target streams: N (world seeds 0..N-1) or a list of values for "
+                        "--stream-set (default 5)")
+    p.add_argument("--stream-set", dest="stream_sets", action="append", default=None,
+                   metavar="KEY={}", help="the override(s) that pick a stream, {} replaced by each "
+                        "--seeds value (default target.seed={}; real data e.g. target.sequence={})")
+    p.add_argument("--pretrain-seeds", default="0", metavar="A,B,...",
+                   help="one pretraining per seed (config key seed); every arm runs on every one")
+    p.add_argument("--checkpoint", default=None, metavar="DIR",
+                   help="adapt this model instead of pretraining (one pretraining seed only)")
+    p.add_argument("--cache", default=None, help="cache (default ~/.cache/codeps_jax)")
+    p.add_argument("--out", required=True, help="the study's folder (an existing one is continued)")
 
     p = add("render", "Render synthetic domains to disk in a dataset layout.")
     p.add_argument("--domain", default="source",
@@ -375,7 +399,33 @@ def cmd_demo(args) -> int:
     return 0
 
 
-COMMANDS = {"demo": cmd_demo, "render": cmd_render, "pretrain": cmd_pretrain, "adapt": cmd_adapt,
+def cmd_study(args) -> int:
+    from codeps_jax import study
+    from codeps_jax.demo import packaged_config, run_study_job
+
+    arms = [study.parse_arm(a) for a in (args.arms or ["codeps"])]
+    try:
+        pretrain_seeds = [int(v) for v in args.pretrain_seeds.split(",")]
+    except ValueError:
+        raise UserError(f"--pretrain-seeds expects integers like 0,1, got {args.pretrain_seeds!r}") from None
+    if args.checkpoint and len(pretrain_seeds) > 1:
+        raise UserError("--checkpoint is one model: it takes no second --pretrain-seeds value")
+    stream_sets = args.stream_sets or ["target.seed={}"]
+    for s in stream_sets:
+        if "{}" not in s or "=" not in s:
+            raise UserError(f"--stream-set {s!r} must look like KEY={{}} (e.g. target.seed={{}})")
+    cache = Path(args.cache) if args.cache else default_cache()
+    result = run_study_job(args.config or packaged_config("synthetic_demo.yaml"), args.overrides,
+                           arms, study.parse_seeds(args.seeds), _writable(args.out),
+                           _writable(str(cache)), pretrain_seeds=pretrain_seeds,
+                           stream_sets=stream_sets,
+                           checkpoint=Path(args.checkpoint) if args.checkpoint else None)
+    print(study.format_study_table(result))
+    print(f"study in {args.out} (study.json, table.md, study.png; each run under runs/)")
+    return 0
+
+
+COMMANDS = {"demo": cmd_demo, "study": cmd_study, "render": cmd_render, "pretrain": cmd_pretrain, "adapt": cmd_adapt,
             "evaluate": cmd_evaluate, "predict": cmd_predict, "convert": cmd_convert}
 
 

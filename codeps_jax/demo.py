@@ -12,40 +12,24 @@ from importlib import resources
 from pathlib import Path
 from typing import Sequence
 
-from codeps_jax import online, report
-from codeps_jax.config import Config, from_dict, load_config, to_dict
+from codeps_jax import online, report, study
+from codeps_jax.config import Config, load_config
 from codeps_jax.errors import CheckpointError
 
 log = logging.getLogger("codeps_jax")
 
-# The methods of the demo as overrides of one config: baselines and ablations are configurations
-# of the same engine, never separate code.
-METHODS: dict[str, tuple[str, ...]] = {
-    "only_source": ("adapt.updates=false",),
-    "codeps": (),
-}
-ABLATIONS: dict[str, tuple[str, ...]] = {
-    "online_only": ("adapt.batch.target_replay=0", "adapt.batch.source_replay=0",
-                    "adapt.batch.mixed=0"),
-    "target_replay": ("adapt.batch.source_replay=0", "adapt.batch.mixed=0"),
-    "no_mixing": ("adapt.mixing.mode=none",),
-    # Not in the paper: source replay as is, not histogram-matched to the online frame (the
-    # mixing's style transfer stays). On the synthetic world this matching costs source mIoU.
-    "no_histogram_matching": ("adapt.histogram_matching=false",),
-    "random_sampling": ("replay_buffer.source_sampling=random",
-                        "replay_buffer.target_sampling=random"),
-    "dacs_classmix": ("adapt.mixing.mode=classmix",),
-    "guda": ("adapt.trainable.encoder=true", "adapt.mixing.mode=none"),
-}
+# The demo's arms besides "only source" (which every study runs) and those --full adds: the
+# shipped ablation configs (configs/ablations/), as overrides of the demo's config: baselines and
+# ablations are configurations of the same engine, never separate code.
+DEMO_ARMS: tuple[str, ...] = ("codeps",)
+FULL_ARMS: tuple[str, ...] = ("online_only", "target_replay", "no_mixing", "no_histogram_matching",
+                              "random_sampling", "dacs_classmix", "guda")
+DEMO_STREAMS = 5  # target streams (world seeds 0..4): the demo's intervals are over these
 
 
 def packaged_config(name: str) -> Path:
     """Path of a YAML config shipped inside the package (codeps_jax/configs/NAME)."""
     return Path(str(resources.files("codeps_jax") / "configs" / name))
-
-
-def method_config(config: Config, name: str, overrides: Sequence[str]) -> Config:
-    return dataclasses.replace(from_dict(to_dict(config), overrides), method=name)
 
 
 def pretrain_key(config: Config) -> str:
@@ -76,26 +60,53 @@ def pretrained_model(config: Config, cache: Path):
 
 
 def run_demo(out: Path, cache: Path, *, full: bool = False, config_path: str | None = None,
-             overrides: Sequence[str] = ()) -> dict:
-    """Runs the demo and writes DIR/metrics.json ({method: metrics}), table.md and pictures."""
+             overrides: Sequence[str] = (), streams: int = DEMO_STREAMS) -> dict:
+    """Runs only source and CoDEPS (with `full`, the ablations too) on `streams` target streams
+    and writes DIR/study.json, table.md (means and paired differences with 95 % intervals),
+    study.png, and for the first stream metrics.json ({method: metrics}) and curve.png."""
     t0 = time.perf_counter()
     path = config_path or packaged_config("synthetic_demo.yaml")
-    config = load_config(path, overrides)
+    arms = [study.shipped_arm(a) for a in (*DEMO_ARMS, *(FULL_ARMS if full else ()))]
+    result = run_study_job(path, overrides, arms, [str(i) for i in range(streams)], out, cache)
+    first = {r["arm"]: out / r["folder"] for r in result["runs"] if r["stream"] == "0"}
+    results = {arm: json.loads((folder / "metrics.json").read_text()) for arm, folder in first.items()}
+    curves = {arm: [json.loads(line) for line in open(folder / "curve.jsonl")]
+              for arm, folder in first.items()}
+    report.write_metrics(out / "metrics.json", results)
+    report.plot_curve(curves, out / "curve.png")
+    print(study.format_study_table(result))
+    print(f"demo finished in {time.perf_counter() - t0:.0f} s; report in {out} (table.md, "
+          f"study.json, study.png; the first stream's metrics.json and curve.png; each run under "
+          f"runs/)")
+    return result
+
+
+def run_study_job(config_path: str | Path, overrides: Sequence[str], arms: Sequence[study.Arm],
+                  streams: Sequence[str], out: Path, cache: Path, *,
+                  pretrain_seeds: Sequence[int] = (0,),
+                  stream_sets: Sequence[str] = ("target.seed={}",),
+                  checkpoint: Path | None = None) -> dict:
+    """`codeps-jax study`: the arms on every stream (see codeps_jax.study), each run an online
+    adaptation of the pretrained model of its pretraining seed (made once per seed and cached,
+    from the study's config with `seed` set to it) or of `checkpoint`."""
+    config = load_config(config_path, overrides)
     config = dataclasses.replace(config, cache_dir=str(cache / "data"))
-    net, variables = pretrained_model(config, cache)
-    methods = dict(METHODS)
-    if full:
-        methods.update(ABLATIONS)
-    results, curves = {}, {}
-    for name, method_overrides in methods.items():
-        cfg = method_config(config, name, method_overrides)
-        metrics = online.adapt(cfg, net, variables, out / name, method=name)
-        results[name] = metrics
-        with open(out / name / "curve.jsonl") as f:
-            curves[name] = [json.loads(line) for line in f]
-    report.write_report(out, results, curves)
-    table = report.format_table(results)
-    print(table)
-    print(f"\ndemo finished in {time.perf_counter() - t0:.0f} s; report in {out} "
-          f"(metrics.json, table.md, curve.png, <method>/before_after.png)")
-    return results
+    models: dict[int, tuple] = {}
+
+    def model_of(seed: int):
+        if seed not in models:
+            if checkpoint is not None:
+                from codeps_jax.checkpoint import load_model
+
+                models[seed] = load_model(Path(checkpoint))
+            else:
+                models[seed] = pretrained_model(dataclasses.replace(config, seed=seed), cache)
+        return models[seed]
+
+    def adapt_run(cfg: Config, folder: Path, run: study.Run) -> dict:
+        net, variables = model_of(run.pretrain_seed)
+        return online.adapt(cfg, net, variables, folder, method=run.arm.name, show_progress=False)
+
+    return study.run_study(config, arms, streams, out, run_fn=adapt_run,
+                           pretrain_seeds=pretrain_seeds, stream_sets=stream_sets,
+                           base_overrides=overrides)

@@ -186,7 +186,7 @@ def _jsonable(obj: Any) -> Any:
     raise TypeError(f"cannot write a {type(obj).__name__} to JSON: {obj!r}")
 
 
-def _write_text(path: str | os.PathLike, text: str) -> None:
+def write_text(path: str | os.PathLike, text: str) -> None:
     # Written next to the target and renamed, so a killed run never leaves half a file behind.
     path = os.fspath(path)
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
@@ -206,7 +206,7 @@ def write_metrics(path: str | os.PathLike, obj: Any) -> None:
     Raises:
       TypeError: for a value that has no JSON form.
     """
-    _write_text(path, json.dumps(_jsonable(obj), sort_keys=True, indent=2, allow_nan=False) + "\n")
+    write_text(path, json.dumps(_jsonable(obj), sort_keys=True, indent=2, allow_nan=False) + "\n")
 
 
 def write_table(path: str | os.PathLike, results: Mapping[str, Mapping[str, Any]]) -> None:
@@ -215,7 +215,7 @@ def write_table(path: str | os.PathLike, results: Mapping[str, Mapping[str, Any]
     classes = format_class_table(results, "protocol_2")
     if classes:
         text += "\n## Class IoU [%], protocol 2\n\n" + classes
-    _write_text(path, text)
+    write_text(path, text)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# The studies behind docs/claims.md: every arm on five target streams (world seeds 0-4), paired
+# with only source stream by stream. Run from the repository root; OUT (default runs/claims)
+# holds one folder per study, and a study run again reuses its finished runs, so this script
+# continues where it was stopped. The pretrained model is the demo's (cached in ~/.cache/codeps_jax).
+set -euo pipefail
+OUT=${OUT:-runs/claims}
+SEEDS=${SEEDS:-5}
+study() { codeps-jax study --seeds "$SEEDS" "$@"; }
+NO_HM="no_hm=adapt.histogram_matching=false adapt.mixing.histogram_matching=false"
+NO_HM_REPLAY="no_hm_replay=adapt.histogram_matching=false"
+OWN="own_colours=adapt.unmatched_source_replay=1"
+NO_MIX_LOSS="no_mix_loss=adapt.loss_weights.semantic_mix=0"
+KITTI=(--set target.domain=target --set target.width=128)
+
+# 1. The light-only target (the demo's): Table I, Table III protocol 3, Table II, the causes.
+light=(--arm codeps --arm "$NO_HM" --arm "$NO_HM_REPLAY" --arm "$OWN" --arm "$NO_MIX_LOSS"
+       --arm online_only --arm target_replay)
+study "${light[@]}" --out "$OUT/light"
+# 2. The KITTI-like target (camera, light, layout, texture).
+study "${KITTI[@]}" --arm codeps --arm "$NO_HM" --arm "$OWN" --arm "$NO_MIX_LOSS" \
+      --arm online_only --arm target_replay --out "$OUT/kitti"
+# 3. Table III's other rows and baselines, Table V's buffers, the EMA against the stream length.
+study "${light[@]}" --arm random_sampling --arm dacs_classmix --arm guda --arm no_mixing \
+      --arm "source_random=replay_buffer.source_sampling=random" \
+      --arm "buffers_15_8=replay_buffer.source_size=15 replay_buffer.target_size=8" \
+      --arm "buffers_15_8_random=replay_buffer.source_size=15 replay_buffer.target_size=8 replay_buffer.source_sampling=random replay_buffer.target_sampling=random" \
+      --arm "ema_0.9=adapt.ema.alpha=0.9" --out "$OUT/light"
+# 4. S -> T1 -> T2 (Table VII): the source kept after two targets.
+study --config experiments/configs/synthetic_two_targets.yaml --arm codeps \
+      --stream-set "stages=[{target: {kind: synthetic, domain: source+target.light, split: train, num_frames: 82, height: 32, width: 64, seed: {}}, ema_alpha: 0.9}, {target: {kind: synthetic, domain: source+dusk.light, split: train, num_frames: 82, height: 32, width: 64, seed: {}}, ema_alpha: 0.7}]" \
+      --out "$OUT/two_targets"
+# 5. A second pretraining (seed 1): how much of the spread the pretraining adds.
+study --arm codeps --arm "$NO_HM" --arm "$OWN" --pretrain-seeds 0,1 --out "$OUT/light_pretrain"
