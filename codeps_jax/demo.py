@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Sequence
 
 from codeps_jax import online, report, study
-from codeps_jax.config import Config, load_config
+from codeps_jax.config import Config, load_config, to_dict
 from codeps_jax.errors import CheckpointError
 
 log = logging.getLogger("codeps_jax")

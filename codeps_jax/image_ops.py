@@ -87,6 +87,7 @@ def warp_to_camera(
     K_source: Intrinsics,
     source_hw: tuple[int, int],
     ignore_out_of_view: bool = True,
+    fill: tuple[float, ...] | None = None,
 ) -> tuple[jax.Array, jax.Array | None]:
     """Renders a target-camera image as the source camera would see it (paper Eq. 7).
 
@@ -104,6 +105,9 @@ def warp_to_camera(
       K_source: intrinsics of the source camera at `source_hw`, fields [] or [B].
       source_hw: (Hs, Ws), static.
       ignore_out_of_view: static; False reproduces the release's padding.
+      fill: without the view mask, the colour [C] that the zero padding blends towards (None:
+        black). The release warps ImageNet-normalised images, whose zeros are the ImageNet mean
+        colour: `fill=IMAGENET_MEAN` on [0, 1] images is that padding.
 
     Returns:
       image' [B, Hs, Ws, C] float32 and labels' [B, Hs, Ws] (labels' dtype) or None.
@@ -129,7 +133,12 @@ def warp_to_camera(
     coords = jnp.stack([x + per_sample(K_target.cx), y + per_sample(K_target.cy)], axis=-1)
     coords = jnp.broadcast_to(coords, (b, hs, ws, 2))
     inside = in_view(coords, (ht, wt)) if ignore_out_of_view else True
-    warped = jnp.where(inside, sample(image, coords, mode="bilinear", padding="zeros"), 0.0)
+    if fill is None:
+        warped = jnp.where(inside, sample(image, coords, mode="bilinear", padding="zeros"), 0.0)
+    else:  # zero padding of image - fill: what the release's normalised warp is, unnormalised
+        base = jnp.asarray(fill, jnp.float32)
+        warped = jnp.where(inside, sample(image - base, coords, mode="bilinear", padding="zeros")
+                           + base, 0.0)
     if labels is None:
         return warped, None
     lab = sample(labels[..., None], coords, mode="nearest", padding="border")

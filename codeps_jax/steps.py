@@ -25,7 +25,7 @@ from codeps_jax.classes import IGNORE_LABEL, LABEL_DIVISOR, THING_IDS
 from codeps_jax.config import (AdaptConfig, ColorJitterConfig, EvalConfig, LossesConfig,
                                MixingConfig, PhotometricConfig, PretrainConfig)
 from codeps_jax.geometry import Intrinsics
-from codeps_jax.models.codeps import CoDEPSNet, normalize_imagenet, pooled_features
+from codeps_jax.models.codeps import IMAGENET_MEAN, CoDEPSNet, normalize_imagenet, pooled_features
 from codeps_jax.state import (TrainState, all_finite, ema_update, select_tree, trainable_subtree,
                               update_if)
 
@@ -203,7 +203,8 @@ def mixed_images(key, *, source_t, source_sem, source_k, mix_targets, mix_target
     # 2. the target image seen through the source camera (constant depth).
     warped, warped_labels = image_ops.warp_to_camera(
         mix_targets, mix_target_labels, intrinsics(target_k), intrinsics(source_k), (hs, ws),
-        ignore_out_of_view=mixing.ignore_out_of_view)
+        ignore_out_of_view=mixing.ignore_out_of_view,
+        fill=None if mixing.ignore_out_of_view else IMAGENET_MEAN)
     # 3. paste: grid cells of the warped target (cut-mix) or source classes (DACS class-mix).
     keys = jax.random.split(k_mask, m)
     source_sem = source_sem.astype(jnp.int32)

@@ -160,6 +160,18 @@ def test_warp_to_camera_without_the_view_mask_is_the_releases_grid_sample():
     np.testing.assert_allclose(out[0], ref[0].permute(1, 2, 0).numpy(), atol=1e-5)
     np.testing.assert_array_equal(out_labels[0], ref_labels[0, 0].numpy())
     assert not np.any(np.asarray(out_labels) == 255)
+    # The release warps ImageNet-normalised tensors: its zero padding is the mean colour.
+    mean, std = np.array([0.485, 0.456, 0.406]), np.array([0.229, 0.224, 0.225])
+    normalised = torch.tensor((image - mean) / std).permute(0, 3, 1, 2)
+    ref = F.grid_sample(normalised, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    ref = ref[0].permute(1, 2, 0).numpy() * std + mean
+    filled, _ = image_ops.warp_to_camera(image, labels, K_t, K_s, (hs, ws),
+                                         ignore_out_of_view=False, fill=tuple(mean))
+    np.testing.assert_allclose(filled[0], ref, atol=1e-5)
+    far = (u <= -1) | (u >= wt) | (v <= -1) | (v >= ht)  # no bilinear tap inside the image
+    assert far.sum() > 0
+    np.testing.assert_allclose(np.asarray(filled)[0][far], np.broadcast_to(mean, (far.sum(), 3)),
+                               atol=1e-6)
 
 
 # --------------------------------------------------------------------------- colour jitter
