@@ -40,6 +40,9 @@ PROTOCOLS: tuple[str, ...] = ("protocol_1", "protocol_2", "protocol_3")
 METRICS: tuple[tuple[str, str, bool], ...] = (
     ("miou", "mIoU", True), ("pq", "PQ", True), ("abs_rel", "AbsRel", False),
     ("rmse", "RMSE", False))
+# what a run's record keeps of its metrics.json beside the protocols
+KEPT: tuple[str, ...] = ("stages", "updates", "update_fraction", "skipped_frames",
+                         "rejected_updates")
 CONFIDENCE = 0.95
 INTERVAL = "Student t, 95 %, over the (pretraining, stream) pairs"
 
@@ -249,18 +252,35 @@ def metric_of(metrics: Mapping, protocol: str, key: str) -> float | None:
     return value if math.isfinite(value) else None
 
 
-def paired_differences(records: Sequence[Mapping], arm: str, protocol: str, key: str
-                       ) -> tuple[list[tuple[int, str]], list[float]]:
-    """The units (pretraining, stream) where both `arm` and the baseline have the metric, and
+def paired_differences(records: Sequence[Mapping], arm: str, protocol: str, key: str,
+                       baseline: str = BASELINE) -> tuple[list[tuple[int, str]], list[float]]:
+    """The units (pretraining, stream) where both `arm` and `baseline` have the metric, and
     arm − baseline on each: the pairing is by unit, never by position in a list."""
-    by_unit: dict[str, dict[tuple[int, str], float]] = {arm: {}, BASELINE: {}}
+    by_unit: dict[str, dict[tuple[int, str], float]] = {arm: {}, baseline: {}}
     for r in records:
         if r["arm"] in by_unit:
             value = metric_of(r["metrics"], protocol, key)
             if value is not None:
                 by_unit[r["arm"]][(int(r["pretrain_seed"]), str(r["stream"]))] = value
-    units = sorted(set(by_unit[arm]) & set(by_unit[BASELINE]))
-    return units, [by_unit[arm][u] - by_unit[BASELINE][u] for u in units]
+    units = sorted(set(by_unit[arm]) & set(by_unit[baseline]))
+    return units, [by_unit[arm][u] - by_unit[baseline][u] for u in units]
+
+
+def compare(records: Sequence[Mapping], arm: str, baseline: str, protocol: str, key: str
+            ) -> dict | None:
+    """The paired difference arm − baseline of one metric (see summarize), with its units and
+    verdict; None when no unit has both."""
+    units, diffs = paired_differences(records, arm, protocol, key, baseline)
+    if not diffs:
+        return None
+    d = summarize(diffs)
+    d["units"] = [list(u) for u in units]
+    d["verdict"] = verdict(d, dict((k, h) for k, _, h in METRICS).get(key, True))
+    seeds = sorted({u[0] for u in units})
+    if len(seeds) > 1:
+        d["per_pretraining_mean"] = {
+            str(s): float(np.mean([x for u, x in zip(units, diffs) if u[0] == s])) for s in seeds}
+    return d
 
 
 def analyze(records: Sequence[Mapping], arms: Sequence[str]) -> dict:
@@ -271,24 +291,15 @@ def analyze(records: Sequence[Mapping], arms: Sequence[str]) -> dict:
     for arm in [BASELINE, *[a for a in arms if a != BASELINE]]:
         out[arm] = {}
         for protocol in PROTOCOLS:
-            for key, _, higher in METRICS:
+            for key, _, _ in METRICS:
                 values = [v for r in records if r["arm"] == arm
                           for v in [metric_of(r["metrics"], protocol, key)] if v is not None]
                 if not values:
                     continue
                 cell = {"value": summarize(values)}
-                if arm != BASELINE:
-                    units, diffs = paired_differences(records, arm, protocol, key)
-                    if diffs:
-                        d = summarize(diffs)
-                        d["units"] = [list(u) for u in units]
-                        d["verdict"] = verdict(d, higher)
-                        seeds = sorted({u[0] for u in units})
-                        if len(seeds) > 1:
-                            d["per_pretraining_mean"] = {
-                                str(s): float(np.mean([x for u, x in zip(units, diffs) if u[0] == s]))
-                                for s in seeds}
-                        cell["difference"] = d
+                d = None if arm == BASELINE else compare(records, arm, BASELINE, protocol, key)
+                if d is not None:
+                    cell["difference"] = d
                 out[arm][f"{protocol}.{key}"] = cell
     return out
 
@@ -351,7 +362,7 @@ def run_study(config: Config, arms: Sequence[Arm], streams: Sequence[str], out: 
             record = {"arm": run.arm.name, "stream": run.stream, "pretrain_seed": run.pretrain_seed,
                       "overrides": run_overrides(run, stream_sets), "key": key, "code": code,
                       "seconds": round(time.perf_counter() - t, 1),
-                      "metrics": {p: metrics.get(p) for p in (*PROTOCOLS, "stages")
+                      "metrics": {p: metrics.get(p) for p in (*PROTOCOLS, *KEPT)
                                   if metrics.get(p) is not None}}
             _write_json(record_path, record)  # last: the run counts as done from here on
             done += 1
@@ -361,7 +372,8 @@ def run_study(config: Config, arms: Sequence[Arm], streams: Sequence[str], out: 
              "pretrain_seeds": list(pretrain_seeds),
              "arms": {r.arm.name: list(r.arm.overrides) for r in runs},
              "results": analyze(records, [a.name for a in arms]),
-             "runs": [{**{k: r[k] for k in ("arm", "stream", "pretrain_seed", "key", "seconds")},
+             "runs": [{**{k: r[k] for k in ("arm", "stream", "pretrain_seed", "key", "seconds",
+                                           "metrics")},
                        "folder": str(folder.relative_to(out))}
                       for r, (*_, folder) in zip(records, planned)]}
     write_outputs(out, study)
@@ -383,7 +395,7 @@ def _write_json(path: Path, obj) -> None:
 # ------------------------------------------------------------------------------------ reporting
 
 
-def _cell(d: Mapping | None, decimals: int) -> str:
+def format_difference(d: Mapping | None, decimals: int) -> str:
     if not d:
         return "–"
     if d["low"] is None:
@@ -392,7 +404,7 @@ def _cell(d: Mapping | None, decimals: int) -> str:
     return f"{mark}{d['mean']:+.{decimals}f}{mark} [{d['low']:+.{decimals}f}, {d['high']:+.{decimals}f}]"
 
 
-def _value_cell(d: Mapping | None, decimals: int) -> str:
+def format_value(d: Mapping | None, decimals: int) -> str:
     if not d:
         return "–"
     if d["low"] is None:
@@ -416,7 +428,7 @@ def format_study_table(study: Mapping) -> str:
              f"{study['interval']}):", "", header, rule]
     for arm, r in results.items():
         lines.append(f"| {arm} | " + " | ".join(
-            _value_cell(r.get(f"{p}.{k}", {}).get("value"), _decimals(k)) for p, k, _ in cols) + " |")
+            format_value(r.get(f"{p}.{k}", {}).get("value"), _decimals(k)) for p, k, _ in cols) + " |")
     lines += ["", f"Paired difference arm − {BASELINE}, mean [95 % interval]; bold where the "
                   "interval excludes 0 (↑: higher is better, ↓: lower):", "",
               "| arm | " + " | ".join(f"P{p[-1]} {h} {'↑' if _higher(k) else '↓'}"
@@ -425,7 +437,7 @@ def format_study_table(study: Mapping) -> str:
         if arm == BASELINE:
             continue
         lines.append(f"| {arm} | " + " | ".join(
-            _cell(r.get(f"{p}.{k}", {}).get("difference"), _decimals(k)) for p, k, _ in cols) + " |")
+            format_difference(r.get(f"{p}.{k}", {}).get("difference"), _decimals(k)) for p, k, _ in cols) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -30,5 +30,17 @@ study "${light[@]}" --arm random_sampling --arm dacs_classmix --arm guda --arm n
 study --config experiments/configs/synthetic_two_targets.yaml --arm codeps \
       --stream-set "stages=[{target: {kind: synthetic, domain: source+target.light, split: train, num_frames: 82, height: 32, width: 64, seed: {}}, ema_alpha: 0.9}, {target: {kind: synthetic, domain: source+dusk.light, split: train, num_frames: 82, height: 32, width: 64, seed: {}}, ema_alpha: 0.7}]" \
       --out "$OUT/two_targets"
-# 5. A second pretraining (seed 1): how much of the spread the pretraining adds.
-study --arm codeps --arm "$NO_HM" --arm "$OWN" --pretrain-seeds 0,1 --out "$OUT/light_pretrain"
+# 5. A second pretraining (seed 1): how much of the spread the pretraining adds. Its runs go
+# into the light study's folder (seed 0's are reused from there); the table is kept apart, then
+# step 3 is repeated to write the light study's full table again (every run reused).
+study --arm codeps --arm "$NO_HM" --arm "$OWN" --pretrain-seeds 0,1 --out "$OUT/light"
+mkdir -p "$OUT/light_pretrain" && cp "$OUT"/light/{study.json,table.md,study.png} "$OUT/light_pretrain/"
+study "${light[@]}" --arm random_sampling --arm dacs_classmix --arm guda --arm no_mixing \
+      --arm "source_random=replay_buffer.source_sampling=random" \
+      --arm "buffers_15_8=replay_buffer.source_size=15 replay_buffer.target_size=8" \
+      --arm "buffers_15_8_random=replay_buffer.source_size=15 replay_buffer.target_size=8 replay_buffer.source_sampling=random replay_buffer.target_sampling=random" \
+      --arm "ema_0.9=adapt.ema.alpha=0.9" --out "$OUT/light"
+# 6. Rounding alone: XLA's LLVM level 1 instead of 3 (another pretrained model too, so a cache of
+# its own): how far the means move against their intervals.
+XLA_FLAGS=--xla_backend_optimization_level=1 \
+  study --arm codeps --cache "$OUT/cache_llvm1" --out "$OUT/light_llvm1"

@@ -43,17 +43,21 @@ def test_study_writes_table_plot_and_results(tmp_path, untrained_checkpoint):
     out = tmp_path / "study"
     _run([ROOT / "experiments" / "camera_rate_study.py", "--out", out, "--config",
           ROOT / "configs" / "synthetic_tiny.yaml", "--checkpoint", untrained_checkpoint,
-          "--cache", tmp_path / "cache", "--max-frames", 6, "--streams", "demo",
-          "--runs", "only_source,every_frame,every_2,adaptive_50"], tmp_path, "study")
-    results = json.loads((out / "results.json").read_text())
-    runs = results["streams"]["demo"]
-    assert list(runs) == ["only_source", "every_frame", "every_2", "adaptive_50"]
+          "--cache", tmp_path / "cache", "--set", "target.num_frames=6", "--seeds", "2",
+          "--streams", "demo", "--runs", "every_frame,every_2,adaptive_50"], tmp_path, "study")
+    result = json.loads((out / "demo" / "study.json").read_text())
+    assert list(result["results"]) == ["only_source", "every_frame", "every_2", "adaptive_50"]
     n_adapt = round(0.7 * 6)
-    assert runs["every_2"]["update_fraction"] == pytest.approx(2 / n_adapt)
-    assert runs["every_frame"]["update_fraction"] == 1.0
-    assert 0 < runs["adaptive_50"]["update_fraction"] <= 1.0
-    for r in runs.values():
-        assert r["protocol_1"]["frames"] == n_adapt
+    runs = result["runs"]
+    assert len(runs) == 4 * 2 and {r["stream"] for r in runs} == {"0", "1"}
+    for r in runs:
+        assert r["metrics"]["protocol_1"]["frames"] == n_adapt
+        if r["arm"] == "every_2":
+            assert r["metrics"]["update_fraction"] == pytest.approx(2 / n_adapt)
+        if r["arm"] == "adaptive_50":
+            assert 0 < r["metrics"]["update_fraction"] <= 1.0
+    d = result["results"]["every_2"]["protocol_1.miou"]["difference"]
+    assert d["n"] == 2 and d["low"] <= d["mean"] <= d["high"]
     table = (out / "table.md").read_text()
-    assert "| every_2 | 50 % |" in table and "adaptive_50" in table
+    assert "| every_2 | 50 % |" in table and "adaptive_50 − every_2" in table
     assert (out / "accuracy_vs_updates.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
