@@ -30,6 +30,8 @@ adapt:
   lr: 0.0001
   checkpoint_every: 1000
   log_every: 5
+  # The release's 300-frame window never fills on a 56-frame stream, so its gate would never act;
+  # with 20 frames the gate is live from frame 21 (docs/differences.md).
   motion_gate: {window: 20}
 replay_buffer: {source_size: 60, target_size: 30}
 eval: {top_k: 64}
