@@ -11,36 +11,39 @@ NO_HM="no_hm=adapt.histogram_matching=false adapt.mixing.histogram_matching=fals
 NO_HM_REPLAY="no_hm_replay=adapt.histogram_matching=false"
 OWN="own_colours=adapt.unmatched_source_replay=1"
 NO_MIX_LOSS="no_mix_loss=adapt.loss_weights.semantic_mix=0"
+NO_SOURCE_CE="no_source_ce=adapt.loss_weights.semantic_source=0"
 KITTI=(--set target.domain=target --set target.width=128)
-
-# 1. The light-only target (the demo's): Table I, Table III protocol 3, Table II, the causes.
 light=(--arm codeps --arm "$NO_HM" --arm "$NO_HM_REPLAY" --arm "$OWN" --arm "$NO_MIX_LOSS"
        --arm online_only --arm target_replay)
+more=(--arm random_sampling --arm dacs_classmix --arm guda --arm no_mixing
+      --arm "source_random=replay_buffer.source_sampling=random"
+      --arm "buffers_15_8=replay_buffer.source_size=15 replay_buffer.target_size=8"
+      --arm "buffers_15_8_random=replay_buffer.source_size=15 replay_buffer.target_size=8 replay_buffer.source_sampling=random replay_buffer.target_sampling=random"
+      --arm "ema_0.9=adapt.ema.alpha=0.9")
+
+# 1. The light-only target (the demo's): Table I, Table III protocol 3, Table II, the causes.
 study "${light[@]}" --out "$OUT/light"
 # 2. The KITTI-like target (camera, light, layout, texture).
 study "${KITTI[@]}" --arm codeps --arm "$NO_HM" --arm "$OWN" --arm "$NO_MIX_LOSS" \
       --arm online_only --arm target_replay --out "$OUT/kitti"
-# 3. Table III's other rows and baselines, Table V's buffers, the EMA against the stream length.
-study "${light[@]}" --arm random_sampling --arm dacs_classmix --arm guda --arm no_mixing \
-      --arm "source_random=replay_buffer.source_sampling=random" \
-      --arm "buffers_15_8=replay_buffer.source_size=15 replay_buffer.target_size=8" \
-      --arm "buffers_15_8_random=replay_buffer.source_size=15 replay_buffer.target_size=8 replay_buffer.source_sampling=random replay_buffer.target_sampling=random" \
-      --arm "ema_0.9=adapt.ema.alpha=0.9" --out "$OUT/light"
-# 4. S -> T1 -> T2 (Table VII): the source kept after two targets.
+# 3. Rounding alone: XLA's LLVM level 1 instead of 3 (another pretrained model too, so a cache of
+# its own): how far the demo's means move against their intervals.
+XLA_FLAGS=--xla_backend_optimization_level=1 \
+  study --arm codeps --cache "$OUT/cache_llvm1" --out "$OUT/light_llvm1"
+# 4. A second pretraining (seed 1): how much of the spread the pretraining adds. Its runs go
+# into the light study's folder (seed 0's are reused from there); its table is kept apart.
+study --arm codeps --pretrain-seeds 0,1 --out "$OUT/light"
+mkdir -p "$OUT/light_pretrain" && cp "$OUT"/light/{study.json,table.md,study.png} "$OUT/light_pretrain/"
+# 5. Table III's other rows and baselines, Table V's buffers, the EMA against the stream length
+# (this also writes the light study's whole table again, every earlier run reused).
+study "${light[@]}" "${more[@]}" --out "$OUT/light"
+# 6. S -> T1 -> T2 (Table VII): the source kept after two targets.
 study --config experiments/configs/synthetic_two_targets.yaml --arm codeps \
       --stream-set "stages=[{target: {kind: synthetic, domain: source+target.light, split: train, num_frames: 82, height: 32, width: 64, seed: {}}, ema_alpha: 0.9}, {target: {kind: synthetic, domain: source+dusk.light, split: train, num_frames: 82, height: 32, width: 64, seed: {}}, ema_alpha: 0.7}]" \
       --out "$OUT/two_targets"
-# 5. A second pretraining (seed 1): how much of the spread the pretraining adds. Its runs go
-# into the light study's folder (seed 0's are reused from there); the table is kept apart, then
-# step 3 is repeated to write the light study's full table again (every run reused).
-study --arm codeps --arm "$NO_HM" --arm "$OWN" --pretrain-seeds 0,1 --out "$OUT/light"
-mkdir -p "$OUT/light_pretrain" && cp "$OUT"/light/{study.json,table.md,study.png} "$OUT/light_pretrain/"
-study "${light[@]}" --arm random_sampling --arm dacs_classmix --arm guda --arm no_mixing \
-      --arm "source_random=replay_buffer.source_sampling=random" \
-      --arm "buffers_15_8=replay_buffer.source_size=15 replay_buffer.target_size=8" \
-      --arm "buffers_15_8_random=replay_buffer.source_size=15 replay_buffer.target_size=8 replay_buffer.source_sampling=random replay_buffer.target_sampling=random" \
-      --arm "ema_0.9=adapt.ema.alpha=0.9" --out "$OUT/light"
-# 6. Rounding alone: XLA's LLVM level 1 instead of 3 (another pretrained model too, so a cache of
-# its own): how far the means move against their intervals.
-XLA_FLAGS=--xla_backend_optimization_level=1 \
-  study --arm codeps --cache "$OUT/cache_llvm1" --out "$OUT/light_llvm1"
+# 7. What the semantic head learns from on the KITTI-like target: the mixes alone (no source CE)
+# and confident pseudo-labels only.
+study "${KITTI[@]}" --arm codeps --arm "$NO_HM" --arm "$OWN" --arm "$NO_MIX_LOSS" \
+      --arm online_only --arm target_replay --arm "$NO_SOURCE_CE" \
+      --arm "confident_0.9=adapt.mixing.confidence_threshold=0.9" --out "$OUT/kitti"
+study "${light[@]}" "${more[@]}" --arm "$NO_SOURCE_CE" --out "$OUT/light"

@@ -193,3 +193,28 @@ def test_pretraining_seeds_multiply_the_grid(tmp_path):
                              run_fn=_fake_adapt(calls), pretrain_seeds=(0, 3))
     assert sorted(c[3] for c in calls) == [0, 0, 0, 0, 3, 3, 3, 3]
     assert result["results"]["codeps"]["protocol_1.miou"]["difference"]["n"] == 4
+
+
+def test_rounding_check_measures_shifts_against_the_first_intervals(tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    spec = importlib.util.spec_from_file_location("rounding_check",
+                                                  root / "experiments" / "rounding_check.py")
+    rc = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(rc)
+
+    def made(shift):
+        records = [_record(study.BASELINE, s, 40.0 + i) for i, s in enumerate("01234")]
+        records += [_record("codeps", s, 41.0 + i + shift + 0.1 * (-1) ** i)
+                    for i, s in enumerate("01234")]
+        return {"results": study.analyze(records, ["codeps"])}
+
+    a, b = made(0.0), made(0.3)
+    by = {(r["arm"], r["what"]): r for r in rc.rows(a, b)}
+    d = by["codeps", "difference"]
+    half = (a["results"]["codeps"]["protocol_1.miou"]["difference"]["high"]
+            - a["results"]["codeps"]["protocol_1.miou"]["difference"]["low"]) / 2
+    assert d["shift"] == pytest.approx(0.3) and d["shift_over_half"] == pytest.approx(0.3 / half)
+    assert by["only_source", "value"]["shift"] == pytest.approx(0.0)
