@@ -461,6 +461,17 @@ def to_dict(config: Any) -> Any:
     return config
 
 
+def yaml_error_line(error: yaml.YAMLError) -> str:
+    """A YAML error in one line: what is wrong and where ("line 3, column 7: ..."), PyYAML's
+    multi-line message folded."""
+    mark = getattr(error, "problem_mark", None)
+    problem = getattr(error, "problem", None)
+    where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
+    text = problem or " ".join(str(error).split())
+    context = getattr(error, "context", None)
+    return f"{where}{text}" + (f" ({context})" if context and problem else "")
+
+
 def _parse_override(item: str) -> tuple[list[str], Any]:
     if "=" not in item:
         raise ConfigError(f"override {item!r} must look like KEY=VALUE (e.g. adapt.ema.alpha=0.9)")
@@ -468,7 +479,7 @@ def _parse_override(item: str) -> tuple[list[str], Any]:
     try:
         value = yaml.safe_load(raw)
     except yaml.YAMLError as e:
-        raise ConfigError(f"override {item!r}: cannot parse value {raw!r}: {e}") from None
+        raise ConfigError(f"override {item!r}: cannot parse value {raw!r}: {yaml_error_line(e)}") from None
     return key.strip().split("."), value
 
 
@@ -512,7 +523,7 @@ def read_yaml(path: Path, _seen: tuple[Path, ...] = ()) -> dict:
     try:
         data = yaml.safe_load(path.read_text()) or {}
     except yaml.YAMLError as e:
-        raise ConfigError(f"config file {str(path)!r} is not valid YAML: {e}") from None
+        raise ConfigError(f"config file {str(path)!r} is not valid YAML: {yaml_error_line(e)}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"config file {str(path)!r} must hold a mapping at the top level")
     base = data.pop("base", None)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import re
+import warnings
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -263,10 +264,20 @@ def _torch_load(src: Path) -> Any:
     if not src.is_file():
         raise CheckpointError(f"{src}: no such file")
     try:
-        return torch.load(src, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch warns about pickle protocols of foreign files
+            warnings.simplefilter("ignore")
+            return torch.load(src, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises many types for foreign or damaged files
-        raise CheckpointError(f"{src}: cannot be read by torch.load ({type(err).__name__}: "
-                              f"{err})") from None
+        # torch's message runs over paragraphs; the reason is the first line after this marker
+        text = str(err).split("WeightsUnpickler error:", 1)[-1]
+        reason = next((line.strip() for line in text.splitlines() if line.strip()),
+                      type(err).__name__)[:160]
+        found = re.search(r"Unsupported global: GLOBAL (\S+)", reason)
+        if found:
+            raise CheckpointError(f"{src}: not a checkpoint of tensors: it pickles "
+                                  f"{found.group(1)}, and torch.load(weights_only=True) runs no "
+                                  "pickled code") from None
+        raise CheckpointError(f"{src}: not a PyTorch checkpoint (torch.load: {reason})") from None
 
 
 def torchvision_resnet_subtree(state_dict: Mapping[str, Any], net: CoDEPSNet, module: str,

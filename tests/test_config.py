@@ -76,9 +76,15 @@ def test_missing_and_malformed_files(tmp_path):
     with pytest.raises(ConfigError, match="does not exist"):
         load_config(tmp_path / "nope.yaml")
     bad = tmp_path / "bad.yaml"
-    bad.write_text("adapt: [1, 2\n")
-    with pytest.raises(ConfigError, match="not valid YAML"):
+    bad.write_text("adapt:\n  lr: [1, 2\n  x: 3\n")
+    with pytest.raises(ConfigError, match="not valid YAML") as err:
         load_config(bad)
+    # one line, naming the file, the line and the column (PyYAML's message spans several)
+    message = str(err.value)
+    assert "\n" not in message and str(bad) in message and "line 3, column 4" in message
+    with pytest.raises(ConfigError, match="cannot parse value") as err:
+        from_dict({}, ["adapt.lr=[1"])
+    assert "\n" not in str(err.value) and "line 1, column 3" in str(err.value)
     loop = tmp_path / "loop.yaml"
     loop.write_text("base: loop.yaml\n")
     with pytest.raises(ConfigError, match="includes itself"):

@@ -229,8 +229,23 @@ def test_unreadable_file(tmp_path):
         convert.convert_checkpoint(tmp_path / "absent.pth", tmp_path / "out")
     bad = tmp_path / "bad.pth"
     bad.write_bytes(b"not a torch file")
-    with pytest.raises(CheckpointError, match="bad.pth"):
+    with pytest.raises(CheckpointError, match="bad.pth: not a PyTorch checkpoint") as err:
         convert.convert_checkpoint(bad, tmp_path / "out")
+    assert "\n" not in str(err.value)
+    # a pickle of other Python objects: torch's weights_only refusal runs over paragraphs
+    import datetime
+    import pickle
+
+    objects = tmp_path / "objects.pth"
+    objects.write_bytes(pickle.dumps({"when": datetime.datetime(2024, 1, 1)}, protocol=2))
+    with pytest.raises(CheckpointError, match="objects.pth: not a checkpoint of tensors") as err:
+        convert.convert_checkpoint(objects, tmp_path / "out")
+    assert "\n" not in str(err.value) and len(str(err.value)) < 300
+    # a file torch reads that holds no state dict
+    listed = tmp_path / "list.pth"
+    torch.save([1, 2, 3], listed)
+    with pytest.raises(CheckpointError, match="list.pth: expected the release's dict"):
+        convert.convert_checkpoint(listed, tmp_path / "out")
 
 
 def test_torch_missing_message(monkeypatch, tmp_path):
