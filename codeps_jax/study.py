@@ -453,7 +453,7 @@ def plot_forest(study: Mapping, path: Path) -> None:
     results = study["results"]
     arms = [a for a in results if a != BASELINE]
     rows = [(a, k, h) for a in arms for k, h, _ in METRICS]
-    fig = Figure(figsize=(4.0 * len(PROTOCOLS), 0.8 + 0.22 * max(1, len(rows))), dpi=100,
+    fig = Figure(figsize=(4.0 * len(PROTOCOLS), 1.2 + 0.22 * max(1, len(rows))), dpi=100,
                  layout="constrained")
     axes = fig.subplots(1, len(PROTOCOLS), squeeze=False)[0]
     for ax, protocol in zip(axes, PROTOCOLS):
@@ -475,10 +475,10 @@ def plot_forest(study: Mapping, path: Path) -> None:
                       fontsize="small")
         ax.set_title(f"protocol {protocol[-1]}: arm − {BASELINE}")
         ax.grid(True, axis="x", alpha=0.3)
-    axes[-1].plot([], [], "x", color="tab:red", label="paper (KITTI-360 seq. 10)")
-    axes[-1].plot([], [], "o-", color="tab:blue", label="95 % interval excludes 0")
-    axes[-1].plot([], [], "o-", color="tab:gray", label="cannot tell")
-    axes[-1].legend(fontsize="x-small", loc="lower right")
+    handles = [axes[0].plot([], [], "x", color="tab:red", label="paper (KITTI-360 seq. 10)")[0],
+               axes[0].plot([], [], "o-", color="tab:blue", label="95 % interval excludes 0")[0],
+               axes[0].plot([], [], "o-", color="tab:gray", label="cannot tell")[0]]
+    fig.legend(handles=handles, loc="outside lower center", ncols=3, fontsize="small")
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, format="png")
 
