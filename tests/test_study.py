@@ -218,3 +218,47 @@ def test_rounding_check_measures_shifts_against_the_first_intervals(tmp_path):
             - a["results"]["codeps"]["protocol_1.miou"]["difference"]["low"]) / 2
     assert d["shift"] == pytest.approx(0.3) and d["shift_over_half"] == pytest.approx(0.3 / half)
     assert by["only_source", "value"]["shift"] == pytest.approx(0.0)
+
+
+def _experiment(name):
+    import importlib.util
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    spec = importlib.util.spec_from_file_location(name, root / "experiments" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_claims_verdicts_follow_the_interval_and_the_metrics_direction():
+    judge = _experiment("claims_report").judge
+    up = {"low": 0.5, "high": 2.0}
+    around = {"low": -0.5, "high": 1.0}
+    down = {"low": -2.0, "high": -0.4}
+    assert judge(up, "miou", "better") == "holds"
+    assert judge(down, "miou", "better") == "does not hold"
+    assert judge(around, "miou", "better") == "cannot tell"
+    # AbsRel: lower is better, so a negative difference is an improvement
+    assert judge(down, "abs_rel", "better") == "holds"
+    assert judge(up, "abs_rel", "worse") == "holds"
+    # forgetting within 1 point
+    assert judge({"low": -0.8, "high": 0.2}, "miou", "within 1") == "holds"
+    assert judge({"low": -2.1, "high": -1.2}, "miou", "within 1") == "does not hold"
+    assert judge({"low": -1.5, "high": -0.5}, "miou", "within 1") == "cannot tell"
+    assert judge(around, "rmse", "near").startswith("holds")
+    assert judge(up, "rmse", "near") == "does not hold"
+
+
+def test_claims_table_reads_the_studies(tmp_path):
+    report = _experiment("claims_report")
+    records = [{"arm": a, "stream": s, "pretrain_seed": 0,
+                "metrics": {"protocol_1": {"miou": 40.0 + i + (2.0 + 0.1 * i if a == "codeps" else 0)}}}
+               for a in ("only_source", "codeps") for i, s in enumerate("01234")]
+    (tmp_path / "light").mkdir()
+    (tmp_path / "light" / "study.json").write_text(json.dumps({"runs": records}))
+    text = report.table(tmp_path)
+    row = next(line for line in text.splitlines()
+               if "Table I" in line and "| light |" in line and "P1 mIoU" in line)
+    assert "+2.20" in row and row.endswith("| 5 | holds |")
+    assert "| kitti | codeps − only_source | P1 mIoU | not run |" in text

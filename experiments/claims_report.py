@@ -1,0 +1,116 @@
+"""The paper's claims against the studies of experiments/claims.sh: one row per claim and metric,
+the paired difference with its 95 % interval (Student t over the streams) and a verdict.
+
+  python experiments/claims_report.py runs/claims > claims_table.md
+
+Verdicts, from the interval of the paired difference (arm − baseline, on the same streams):
+- "better" / "worse" claims: holds when the interval excludes 0 in the claimed direction, does not
+  hold when it excludes 0 in the other, cannot tell when it holds 0;
+- "within X": the arm loses at most X (forgetting "within 1 mIoU point"): holds when the whole
+  interval lies above −X (in the metric's good direction), does not hold when it lies below −X;
+- "near": no difference seen: holds when the interval holds 0, does not hold when it excludes it
+  (at n = 5 this is weak evidence of sameness, and is said so).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from codeps_jax import study
+
+# (claim, study folder, arm, baseline, metric "protocol_N.key", expectation)
+CLAIMS: list[tuple[str, str, str, str, str, str]] = []
+
+
+def _add(claim, folder, arm, baseline, metrics, expect):
+    for m in metrics:
+        CLAIMS.append((claim, folder, arm, baseline, m, expect))
+
+
+TARGET = ("protocol_1.miou", "protocol_1.pq", "protocol_1.abs_rel", "protocol_1.rmse",
+          "protocol_2.miou", "protocol_2.pq", "protocol_2.abs_rel", "protocol_2.rmse")
+for _folder in ("light", "kitti"):
+    _add("Table I: CoDEPS beats only source on the target", _folder, "codeps", study.BASELINE,
+         TARGET, "better")
+    _add("Table III (P3): CoDEPS keeps the source, within 1 mIoU point", _folder, "codeps",
+         study.BASELINE, ("protocol_3.miou",), "within 1")
+    _add("Table II: online image only overfits (P2 depth no better than only source)", _folder,
+         "online_only", study.BASELINE, ("protocol_2.abs_rel", "protocol_2.rmse"), "near")
+    _add("Table II: online image only forgets the source depth (P3 AbsRel up)", _folder,
+         "online_only", study.BASELINE, ("protocol_3.abs_rel",), "worse")
+    _add("Table II: target replay improves the target depth", _folder, "target_replay",
+         study.BASELINE, ("protocol_1.abs_rel", "protocol_2.abs_rel"), "better")
+    _add("Table II: target replay forgets the source depth (P3 AbsRel up)", _folder,
+         "target_replay", study.BASELINE, ("protocol_3.abs_rel",), "worse")
+    _add("Table II: CoDEPS is near target replay on the target depth", _folder, "codeps",
+         "target_replay", ("protocol_1.abs_rel", "protocol_2.abs_rel"), "near")
+    _add("Table II: CoDEPS keeps the source depth better than target replay", _folder, "codeps",
+         "target_replay", ("protocol_3.abs_rel",), "better")
+_add("Table III: CoDEPS (diversity + RCS) beats random sampling", "light", "codeps",
+     "random_sampling", ("protocol_2.miou", "protocol_2.pq", "protocol_3.miou"), "better")
+_add("Table III: CoDEPS beats DACS class-mix", "light", "codeps", "dacs_classmix",
+     ("protocol_1.miou", "protocol_2.miou", "protocol_2.pq"), "better")
+_add("Table III: CoDEPS beats the GUDA-style baseline (trainable encoder)", "light", "codeps",
+     "guda", ("protocol_1.miou", "protocol_2.miou", "protocol_3.miou"), "better")
+_add("Table III: GUDA-style forgets the source (P3 mIoU down)", "light", "guda", study.BASELINE,
+     ("protocol_3.miou",), "worse")
+_add("Table V: a larger buffer helps (60 + 30 against 15 + 8)", "light", "codeps",
+     "buffers_15_8", ("protocol_2.miou", "protocol_2.abs_rel", "protocol_3.miou"), "better")
+_add("Table V: diversity + RCS beat random sampling at equal size (15 + 8)", "light",
+     "buffers_15_8", "buffers_15_8_random", ("protocol_2.miou", "protocol_3.miou"), "better")
+_add("Table VII: after S -> T1 -> T2 the source is kept, within 1 mIoU point", "two_targets",
+     "codeps", study.BASELINE, ("protocol_3.miou",), "within 1")
+
+
+def judge(d: dict, key: str, expect: str) -> str:
+    higher = dict((k, h) for k, _, h in study.METRICS)[key]
+    sign = 1.0 if higher else -1.0  # the difference in the metric's good direction
+    lo, hi = sorted((sign * d["low"], sign * d["high"]))
+    if expect in ("better", "worse"):
+        if lo > 0:
+            return "holds" if expect == "better" else "does not hold"
+        if hi < 0:
+            return "holds" if expect == "worse" else "does not hold"
+        return "cannot tell"
+    if expect.startswith("within"):
+        x = float(expect.split()[1])
+        return "holds" if lo > -x else "does not hold" if hi < -x else "cannot tell"
+    if expect == "near":
+        return "holds (no difference seen)" if lo <= 0 <= hi else "does not hold"
+    raise ValueError(expect)
+
+
+def table(root: Path) -> str:
+    lines = ["| claim | target | arm − baseline | metric | difference [95 % interval] | n | verdict |",
+             "|---|---|---|---|---:|---:|---|"]
+    cache: dict[str, dict | None] = {}
+    for claim, folder, arm, baseline, metric, expect in CLAIMS:
+        if folder not in cache:
+            path = root / folder / "study.json"
+            cache[folder] = json.loads(path.read_text()) if path.is_file() else None
+        s = cache[folder]
+        protocol, key = metric.split(".")
+        d = None if s is None else study.compare(s["runs"], arm, baseline, protocol, key)
+        name = f"P{protocol[-1]} {dict((k, h) for k, h, _ in study.METRICS)[key]}"
+        if d is None or d["low"] is None:
+            lines.append(f"| {claim} | {folder} | {arm} − {baseline} | {name} | not run | – | – |")
+            continue
+        cell = study.format_difference(d, 3 if key == "abs_rel" else 2)
+        lines.append(f"| {claim} | {folder} | {arm} − {baseline} | {name} | {cell} | {d['n']} | "
+                     f"{judge(d, key, expect)} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("root", help="the studies' folder (experiments/claims.sh's OUT)")
+    args = ap.parse_args(argv)
+    print(table(Path(args.root)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
