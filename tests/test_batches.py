@@ -4,26 +4,16 @@ import numpy as np
 import pytest
 
 from codeps_jax.batches import (abstract_batch, assemble_batch, batch_spec, make_target_buffer,
-                                source_spec, target_spec)
-from codeps_jax.buffers import SourceBuffer, item_nbytes
+                                target_spec)
+from codeps_jax.buffers import item_nbytes
 from codeps_jax.config import from_dict
 from codeps_jax.data.sample import Sample
 from codeps_jax.errors import UserError
+from helpers import random_source
 
 
 def _sample(rng, hw=(32, 96), k=(40.0, 40.0, 48.0, 16.0)):
     return Sample(frames=rng.integers(0, 256, (3, *hw, 3), dtype=np.uint8), intrinsics=k)
-
-
-def random_source(rng, hw=(32, 64), n=3):
-    """A source buffer of `n` random labelled triplets (also used by test_experiments.py)."""
-    buf = SourceBuffer(source_spec(hw), n, seed=0)
-    for _ in range(n):
-        buf.add({"frames": rng.integers(0, 256, (3, *hw, 3), dtype=np.uint8),
-                 "intrinsics": np.array([70, 70, 32, 16], np.float32),
-                 "semantic": rng.integers(0, 14, hw).astype(np.uint8),
-                 "semantic_weights": np.ones(hw, np.float32)})
-    return buf
 
 
 def test_batch_has_fixed_shapes_and_zero_weight_slots_while_the_buffer_fills():

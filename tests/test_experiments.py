@@ -14,7 +14,7 @@ from codeps_jax.batches import assemble_batch, make_target_buffer
 from codeps_jax.config import ConfigError, from_dict, load_config
 from codeps_jax.data.sample import Sample
 from codeps_jax.errors import UserError
-from test_batches import random_source
+from helpers import HT, WT, make_batch, random_source
 
 ROOT = Path(__file__).resolve().parent.parent
 _SPEC = importlib.util.spec_from_file_location("ground_truth_mixing",
@@ -119,7 +119,6 @@ def test_the_step_pastes_the_given_labels_in_place_of_the_pseudo_labels(adapt_st
     import jax.numpy as jnp
 
     from codeps_jax import steps
-    from test_steps import HT, WT, make_batch
 
     s = adapt_step_tiny
     net, fresh = s.net, s.fresh

@@ -24,32 +24,13 @@ from codeps_jax.config import (AdaptConfig, ColorJitterConfig, EmaConfig, EvalCo
 from codeps_jax.models.codeps import CoDEPSNet
 from codeps_jax.models.resnet import TEST_DEPTH
 from codeps_jax.state import create_train_state, ema_update, make_optimizer, update_if
+from helpers import HS, HT, K_S, WS, WT, make_batch, panning_frames
 
-HT, WT, HS, WS = 32, 96, 32, 64
-K_T = np.array([37.0, 37.0, 47.5, 20.0], np.float32)
-K_S = np.array([70.0, 70.0, 31.5, 15.5], np.float32)
 ALPHA = 0.9
 ADAPT = AdaptConfig(ema=EmaConfig(alpha=ALPHA))
 STATIC = {"adapt": ADAPT, "loss": LossesConfig(), "post": EvalConfig(top_k=16)}  # adapt_step's
 TRACES = []  # [the shared step's trace list] (conftest's adapt_step_tiny)
 NO_JITTER = ColorJitterConfig(brightness=0.0, contrast=0.0, saturation=0.0, hue=0.0)
-
-
-def _frames(rng, n, h, w):
-    base = rng.integers(0, 256, (n, 1, h, w, 3), dtype=np.uint8)
-    shift = np.roll(base, 1, axis=3), base, np.roll(base, -1, axis=3)
-    return np.concatenate(shift, axis=1)  # a camera panning sideways by one pixel per frame
-
-
-def make_batch(rng, *, valid=(1.0, 0.0)):
-    return {
-        "online": _frames(rng, 1, HT, WT)[0], "online_k": K_T,
-        "target": _frames(rng, 2, HT, WT), "target_k": np.stack([K_T, K_T]),
-        "target_valid": np.array(valid, np.float32),
-        "source": _frames(rng, 2, HS, WS), "source_k": np.stack([K_S, K_S]),
-        "source_semantic": rng.integers(0, 14, (2, HS, WS)).astype(np.uint8),
-        "source_weights": np.ones((2, HS, WS), np.float32),
-    }
 
 
 @pytest.fixture(scope="module")
@@ -458,7 +439,7 @@ def test_pretraining_rejects_a_non_finite_update_and_keeps_the_state():
     b = 2
     rng = np.random.default_rng(11)
     zeros = np.zeros((b, HS, WS), np.float32)
-    batch = {"frames": _frames(rng, b, HS, WS), "k": np.tile(K_S, (b, 1)),
+    batch = {"frames": panning_frames(rng, b, HS, WS), "k": np.tile(K_S, (b, 1)),
              "semantic": np.zeros((b, HS, WS), np.uint8), "semantic_weights": np.ones_like(zeros),
              "center": zeros[..., None], "center_weights": zeros,
              "offset": np.zeros((b, HS, WS, 2), np.float32), "offset_weights": zeros}
@@ -489,7 +470,7 @@ def test_pretraining_losses_compare_the_jittered_frames(jittered_targets):
     b = 2
     rng = np.random.default_rng(10)
     zeros = np.zeros((b, HS, WS), np.float32)
-    batch = {"frames": _frames(rng, b, HS, WS), "k": np.tile(K_S, (b, 1)),
+    batch = {"frames": panning_frames(rng, b, HS, WS), "k": np.tile(K_S, (b, 1)),
              "semantic": np.zeros((b, HS, WS), np.uint8), "semantic_weights": zeros,
              "center": zeros[..., None], "center_weights": zeros,
              "offset": np.zeros((b, HS, WS, 2), np.float32), "offset_weights": zeros}
@@ -662,7 +643,7 @@ def test_warm_start_step_is_the_papers_step_plus_the_supervised_terms():
     b = 2
     rng = np.random.default_rng(11)
     zeros = np.zeros((b, HS, WS), np.float32)
-    batch = {"frames": _frames(rng, b, HS, WS), "k": np.tile(K_S, (b, 1)),
+    batch = {"frames": panning_frames(rng, b, HS, WS), "k": np.tile(K_S, (b, 1)),
              "semantic": rng.integers(0, 14, (b, HS, WS)).astype(np.uint8),
              "semantic_weights": np.ones((b, HS, WS), np.float32),
              "center": rng.random((b, HS, WS, 1)).astype(np.float32), "center_weights": zeros + 1,
@@ -717,8 +698,7 @@ def test_unmatched_source_replay_keeps_the_last_samples_in_their_own_colours(unm
     histogram-matched ones (frame by frame to online frame t), the last k the frames as stored;
     the target side is untouched. No jitter, so the network inputs are the frames themselves."""
     batch = make_batch(np.random.default_rng(4))
-    no_jitter = ColorJitterConfig(brightness=0.0, contrast=0.0, saturation=0.0, hue=0.0)
-    adapt = AdaptConfig(color_jitter=no_jitter, unmatched_source_replay=unmatched)
+    adapt = AdaptConfig(color_jitter=NO_JITTER, unmatched_source_replay=unmatched)
     keys = jax.random.split(jax.random.PRNGKey(0))
     x = jax.jit(functools.partial(steps._adapt_inputs, adapt=adapt, loss=LossesConfig()))(
         batch, *keys)

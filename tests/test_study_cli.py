@@ -4,7 +4,6 @@ continues with only the missing runs, and a study run again reuses every run."""
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import time
