@@ -167,6 +167,7 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
     if stream is not None and len(stages) > 1:
         raise UserError("--stream replaces the target of a single-stage run; the config has stages")
     streams = _open_streams(config, stages, target, stream, max_frames)
+    _check_first_frames(streams[0])  # before anything is compiled
     ckpt_root = out_dir / "checkpoints"
     run = _start_run(config, net, variables, method or config.method, stages, streams, source,
                      ckpt_root, batching,
@@ -189,6 +190,34 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
     metrics = _run_metrics(run, _protocol_3(run, source_val))
     _write_outputs(out_dir, run, metrics, tb)
     return metrics
+
+
+FIRST_FRAMES = 8  # how many of a stream's first frames must not all be unusable
+
+
+def _check_first_frames(stream: _StageStream) -> None:
+    """UserError when none of the stream's first FIRST_FRAMES adapted frames can be read."""
+    n = min(FIRST_FRAMES, stream.adapt_frames)
+    reasons = []
+    for i in range(n):
+        try:
+            checked_sample(resize_sample(stream.dataset[i], stream.hw), i)
+            return
+        except BadFrameError as e:
+            reasons.append(str(e))
+    raise UserError(f"none of the first {n} frames of the target stream can be used (frame 0: "
+                    f"{reasons[0]}); nothing was compiled or written")
+
+
+def _check_some_frame_adapted(run: _Run) -> None:
+    """UserError when the current stage's adapted frames were all skipped."""
+    if not run.p1.frames:
+        stream = run.streams[run.stage_index]
+        domain = run.stages[run.stage_index].target.domain
+        first = run.skipped[0] if run.skipped else "no reason recorded"
+        raise UserError(f"the target stream{f' ({domain})' if domain else ''} had no usable frame "
+                        f"among its {stream.adapt_frames} adapted frames ({len(run.skipped)} "
+                        f"skipped; the first: {first})")
 
 
 def _open_streams(config: Config, stages: tuple[StageConfig, ...], target, stream: str | None,
@@ -372,6 +401,7 @@ def _adapt_stage(run: _Run, tb: report.TensorBoardLogger, signals: _CaughtSignal
             _synchronous_frames(run, step_fn, stage, tb, signals, bar)
     finally:
         bar.close()
+    _check_some_frame_adapted(run)
     # Protocol 2 of this stage: the frozen adapted (EMA) model on the rest of its stream.
     p2 = evaluate(run.net, run.state.ema_params, run.state.batch_stats, Resized(ds, hw_t), config,
                   indices=range(n_adapt, n_total), predict_fn=run.predict_fn,

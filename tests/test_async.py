@@ -289,3 +289,49 @@ def test_asynchronous_cli_run_with_the_real_tiny_network(untrained_checkpoint, t
     curve = [json.loads(line) for line in (out / "curve.jsonl").read_text().splitlines()]
     assert [p["frame"] for p in curve] == list(range(n_adapt))
     assert [p["updates"] for p in curve] == sorted(p["updates"] for p in curve)
+
+
+class BadStream(FakeStream):
+    """FakeStream whose frames fail as a truncated file does; with `first_look_ok` frame 0 reads
+    once (a stream that goes bad after its first look)."""
+
+    def __init__(self, first_look_ok=False):
+        super().__init__()
+        self.looks = 1 if first_look_ok else 0
+
+    def __getitem__(self, i):
+        from codeps_jax.errors import BadFrameError
+
+        if i == 0 and self.looks:
+            self.looks -= 1
+            return self.samples[i]
+        raise BadFrameError(f"f{i}.png: truncated file")
+
+
+def _adapt_stream(model, out, fakes, monkeypatch, stream):
+    monkeypatch.setattr(online, "make_frame_predict", fakes.frame_predict)
+    monkeypatch.setattr(online, "make_predict", fakes.predict)
+    monkeypatch.setattr(online, "make_update_step", fakes.update_step)
+    monkeypatch.setattr(online, "_feature_dim", lambda net, variables, hw: 512)
+    monkeypatch.setattr(online, "save_model", lambda *a, **k: None)
+    net, variables = model
+    return online.adapt(_config(), net, variables, out, target=stream, show_progress=False)
+
+
+def test_a_stream_whose_first_frames_are_unusable_fails_before_compiling(model, tmp_path,
+                                                                        monkeypatch):
+    fakes = Fakes()
+    with pytest.raises(UserError, match=r"none of the first 8 frames .*f0.png: truncated file"):
+        _adapt_stream(model, tmp_path / "out", fakes, monkeypatch, BadStream())
+    assert fakes.ahead == [] and fakes.stepped == []  # nothing compiled, nothing updated
+    assert not (tmp_path / "out" / "metrics.json").exists()
+
+
+def test_a_stream_with_no_usable_adapted_frame_exits_with_one_line(model, tmp_path, monkeypatch):
+    fakes = Fakes()
+    with pytest.raises(UserError) as err:
+        _adapt_stream(model, tmp_path / "out", fakes, monkeypatch, BadStream(first_look_ok=True))
+    message = str(err.value)
+    assert "\n" not in message and f"among its {N_ADAPT} adapted frames" in message
+    assert f"{N_ADAPT} skipped" in message and "f0.png: truncated file" in message
+    assert fakes.stepped == [] and not (tmp_path / "out" / "metrics.json").exists()
