@@ -3,7 +3,7 @@ frames get an update (`adapt.schedule`), on the demo's synthetic stream and the 
 over several target streams with paired differences (the study runner of `codeps-jax study`).
 
 Every run predicts and scores every frame; what changes is how many frames the model learns from:
-all (the paper), every k-th (50 / 25 / 10 %), or the same budget given to the frames most novel
+all (the paper, "codeps"), every k-th (50 / 25 / 10 %), or the same budget given to the frames most novel
 to the target buffer (`adaptive`, 50 / 25 %). "only source" is the model never updated. Each arm
 is paired with only source on every stream, and `adaptive` with `every k` at the same budget
 (adaptive_50 − every_2, adaptive_25 − every_4), each difference with its 95 % interval:
@@ -11,10 +11,10 @@ is paired with only source on every stream, and `adaptive` with `every k` at the
   python experiments/camera_rate_study.py --out runs/camera_rate [--seeds 5]
   python experiments/camera_rate_study.py --out /tmp/cr --config configs/synthetic_tiny.yaml \\
       --checkpoint runs/pretrained --set target.num_frames=8 --seeds 2 --streams demo \\
-      --runs every_frame,every_2,adaptive_50
+      --runs codeps,every_2,adaptive_50
 
-Writes, per stream, OUT/<stream>/ (the study's study.json, table.md, study.png and runs/), and
-OUT/table.md and OUT/accuracy_vs_updates.png over all streams.
+Writes, per stream, OUT/<stream>/ (the study's study.json, table.md, study.png and runs/) and
+OUT/study_<stream>.json, and OUT/table.md and OUT/accuracy_vs_updates.png over all streams.
 """
 
 from __future__ import annotations
@@ -36,9 +36,10 @@ STREAMS = {
     "demo": (),  # the demo's target: the source's streets in the target's light
     "kitti": ("target.domain=target", "target.width=128"),  # camera, light, layout, texture
 }
-# name -> (overrides, nominal update fraction); "every_frame" is the demo's codeps run.
+# name -> (overrides, nominal update fraction); "codeps" (every frame) is the demo's codeps run,
+# under its name, so that a study folder shared with the demo's runs reuses them.
 RUNS = {
-    "every_frame": ((), 1.0),
+    "codeps": ((), 1.0),
     "every_2": (("adapt.schedule.kind=every", "adapt.schedule.every=2"), 0.5),
     "every_4": (("adapt.schedule.kind=every", "adapt.schedule.every=4"), 0.25),
     "every_10": (("adapt.schedule.kind=every", "adapt.schedule.every=10"), 0.1),
@@ -57,6 +58,8 @@ def run(out: Path, config_path, overrides, streams, runs, seeds, cache, checkpoi
         results[stream] = run_study_job(config_path or packaged_config("synthetic_demo.yaml"),
                                         [*overrides, *STREAMS[stream]], arms, seeds, out / stream,
                                         cache, checkpoint=checkpoint)
+        # kept beside the stream's folder too, which another study may share and rewrite
+        (out / f"study_{stream}.json").write_text(json.dumps(results[stream], indent=1) + "\n")
     return results
 
 
@@ -64,7 +67,7 @@ def update_fraction(result: dict, arm: str) -> float | None:
     """The arm's mean fraction of updated frames over its runs (only source: 0)."""
     if arm == study.BASELINE:
         return 0.0
-    values = [r["metrics"].get("update_fraction", 1.0 if arm == "every_frame" else None)
+    values = [r["metrics"].get("update_fraction", 1.0 if arm == "codeps" else None)
               for r in result["runs"] if r["arm"] == arm]
     values = [v for v in values if v is not None]
     return float(np.mean(values)) if values else None
@@ -138,7 +141,8 @@ def plot(out: Path, results: dict) -> Path:
                     for arm, cells in result["results"].items():
                         d = cells.get(f"{p}.{key}", {}).get("difference")
                         frac = update_fraction(result, arm)
-                        if arm.startswith(kind) and d is not None and frac is not None:
+                        ours = arm.startswith(kind) or (kind == "every" and arm == "codeps")
+                        if ours and d is not None and frac is not None:
                             half = 0.0 if d["low"] is None else (d["high"] - d["low"]) / 2
                             points.append((frac, d["mean"], half))
                     if kind == "every":

@@ -15,8 +15,7 @@ NO_SOURCE_CE="no_source_ce=adapt.loss_weights.semantic_source=0"
 KITTI=(--set target.domain=target --set target.width=128)
 light=(--arm codeps --arm "$NO_HM" --arm "$NO_HM_REPLAY" --arm "$OWN" --arm "$NO_MIX_LOSS"
        --arm online_only --arm target_replay)
-more=(--arm random_sampling --arm dacs_classmix --arm guda --arm no_mixing
-      --arm "source_random=replay_buffer.source_sampling=random"
+more=(--arm random_sampling --arm dacs_classmix --arm guda
       --arm "buffers_15_8=replay_buffer.source_size=15 replay_buffer.target_size=8"
       --arm "buffers_15_8_random=replay_buffer.source_size=15 replay_buffer.target_size=8 replay_buffer.source_sampling=random replay_buffer.target_sampling=random"
       --arm "ema_0.9=adapt.ema.alpha=0.9")
@@ -41,9 +40,14 @@ study "${light[@]}" "${more[@]}" --out "$OUT/light"
 study --config experiments/configs/synthetic_two_targets.yaml --arm codeps \
       --stream-set "stages=[{target: {kind: synthetic, domain: source+target.light, split: train, num_frames: 82, height: 32, width: 64, seed: {}}, ema_alpha: 0.9}, {target: {kind: synthetic, domain: source+dusk.light, split: train, num_frames: 82, height: 32, width: 64, seed: {}}, ema_alpha: 0.7}]" \
       --out "$OUT/two_targets"
-# 7. What the semantic head learns from on the KITTI-like target: the mixes alone (no source CE)
+# 7. The update fraction with intervals (docs/camera_rate.md) on the demo's stream: its study
+# folder is the light study's, so only source and every frame are reused; then the light study's
+# table is written again (every run reused).
+mkdir -p "$OUT/camera_rate" && ln -sfn ../light "$OUT/camera_rate/demo"
+python experiments/camera_rate_study.py --seeds "$SEEDS" --streams demo --out "$OUT/camera_rate"
+study "${light[@]}" "${more[@]}" --out "$OUT/light"
+# 8. What the semantic head learns from on the KITTI-like target: the mixes alone (no source CE)
 # and confident pseudo-labels only.
 study "${KITTI[@]}" --arm codeps --arm "$NO_HM" --arm "$OWN" --arm "$NO_MIX_LOSS" \
       --arm online_only --arm target_replay --arm "$NO_SOURCE_CE" \
       --arm "confident_0.9=adapt.mixing.confidence_threshold=0.9" --out "$OUT/kitti"
-study "${light[@]}" "${more[@]}" --arm "$NO_SOURCE_CE" --out "$OUT/light"
