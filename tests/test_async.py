@@ -291,6 +291,38 @@ def test_asynchronous_cli_run_with_the_real_tiny_network(untrained_checkpoint, t
     assert [p["updates"] for p in curve] == sorted(p["updates"] for p in curve)
 
 
+@pytest.mark.slow
+def test_asynchronous_cli_killed_by_sigkill_resumes_from_its_last_checkpoint(untrained_checkpoint,
+                                                                             tmp_path):
+    """SIGKILL (no handler runs, no final save) of the asynchronous mode: `--resume` continues
+    from the newest complete checkpoint and predicts each remaining frame once."""
+    out = tmp_path / "out"
+    args = [sys.executable, "-m", "codeps_jax.cli", "adapt", "--config", str(TINY), "--set",
+            f"cache_dir={tmp_path / 'cache'}", "--set", "source_val.kind=null", "--set",
+            "adapt.checkpoint_every=2", "--checkpoint", str(untrained_checkpoint), "--out",
+            str(out), "--max-frames", "10", "--asynchronous", "--fps", "2"]
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    import time
+    deadline = time.monotonic() + 1200
+    while (latest_run(out / "checkpoints") is None and proc.poll() is None
+           and time.monotonic() < deadline):
+        time.sleep(0.1)
+    proc.kill()
+    proc.wait()
+    kept = latest_run(out / "checkpoints")
+    assert kept is not None and not (out / "metrics.json").exists()
+    position = int(kept.name.split("_")[-1])
+    resumed = subprocess.run([*args, "--resume"], capture_output=True, text=True, timeout=1500)
+    assert resumed.returncode == 0, resumed.stderr[-4000:]
+    n_adapt = round(0.7 * 10)
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["protocol_1"]["frames"] == n_adapt and "interrupted" not in m
+    curve = [json.loads(line) for line in (out / "curve.jsonl").read_text().splitlines()]
+    assert [p["frame"] for p in curve] == list(range(n_adapt))  # restored, then the rest once
+    timing = json.loads((out / "timing.json").read_text())
+    assert timing["predictions"] == n_adapt - position
+
+
 class BadStream(FakeStream):
     """FakeStream whose frames fail as a truncated file does; with `first_look_ok` frame 0 reads
     once (a stream that goes bad after its first look)."""
@@ -335,3 +367,65 @@ def test_a_stream_with_no_usable_adapted_frame_exits_with_one_line(model, tmp_pa
     assert "\n" not in message and f"among its {N_ADAPT} adapted frames" in message
     assert f"{N_ADAPT} skipped" in message and "f0.png: truncated file" in message
     assert fakes.stepped == [] and not (tmp_path / "out" / "metrics.json").exists()
+
+
+class _Died(BaseException):
+    """A process death inside a save: no `except Exception` of orbax's catches it."""
+
+
+def _failing_save(monkeypatch, at_save, error):
+    """Makes the `at_save`-th checkpoint save (1-based) raise `error` once it has written its
+    arrays into orbax's temporary folder."""
+    from codeps_jax import run_state
+
+    real, calls = run_state._NpzHandler.save, []
+
+    def save(self, directory, args):
+        real(self, directory, args)
+        calls.append(directory)
+        if len(calls) == at_save:
+            raise error
+
+    monkeypatch.setattr(run_state._NpzHandler, "save", save)
+
+
+def test_a_death_in_the_middle_of_a_save_resumes_from_the_previous_checkpoint(model, tmp_path,
+                                                                              monkeypatch):
+    """Checkpoints every 4 frames; the process dies inside the save at frame 8, after writing
+    its temporary folder: the frame-4 checkpoint is what a resume finds, the leftover is ignored
+    and removed, and the resumed run ends with the uninterrupted run's metrics and curve."""
+    _adapt(model, tmp_path / "a", Fakes(), monkeypatch)
+    with monkeypatch.context() as m:
+        _failing_save(m, 2, _Died())
+        with pytest.raises(_Died):
+            _adapt(model, tmp_path / "b", Fakes(), monkeypatch)
+    root = tmp_path / "b" / "checkpoints"
+    leftovers = [p.name for p in root.iterdir() if "tmp" in p.name]
+    assert leftovers and all(name.startswith("frame_000008") for name in leftovers)
+    assert latest_run(root).name == "frame_000004"
+    resumed = Fakes()
+    _adapt(model, tmp_path / "b", resumed, monkeypatch, resume=True)
+    assert [f for f, _ in resumed.seen] == [] and resumed.stepped == list(range(4, N_ADAPT))
+    for name in ("metrics.json", "curve.jsonl"):
+        assert (tmp_path / "a" / name).read_text() == (tmp_path / "b" / name).read_text(), name
+    assert not [p for p in root.iterdir() if "tmp" in p.name]  # the next save removed it
+
+
+def test_a_full_disk_stops_the_run_with_one_line_and_keeps_the_last_checkpoint(model, tmp_path,
+                                                                               monkeypatch):
+    import errno
+
+    _adapt(model, tmp_path / "a", Fakes(), monkeypatch)
+    with monkeypatch.context() as m:
+        _failing_save(m, 2, OSError(errno.ENOSPC, "No space left on device"))
+        with pytest.raises(UserError) as err:
+            _adapt(model, tmp_path / "b", Fakes(), monkeypatch)
+    root = tmp_path / "b" / "checkpoints"
+    message = str(err.value)
+    assert "\n" not in message and str(root) in message and "No space left" in message
+    assert "previous checkpoint is kept" in message
+    assert latest_run(root).name == "frame_000004"
+    assert not (tmp_path / "b" / "metrics.json").exists()
+    _adapt(model, tmp_path / "b", Fakes(), monkeypatch, resume=True)
+    for name in ("metrics.json", "curve.jsonl"):
+        assert (tmp_path / "a" / name).read_text() == (tmp_path / "b" / name).read_text(), name
