@@ -100,6 +100,7 @@ class _Run:
         mode's time; frame_predict: the jitted prediction of an online frame (with its pose).
       timing: seconds of this process's predictions and updates, the asynchronous mode's lags.
       steps_ahead: {stage index: its update step}, compiled before the state existed.
+      monitor: called with the global frame count after each consumed frame (see `adapt`).
     """
 
     config: Config
@@ -130,6 +131,7 @@ class _Run:
     timing: dict = dataclasses.field(default_factory=lambda: {
         "prediction_s": [], "update_s": [], "lag_s": [], "displaced": 0})
     steps_ahead: dict = dataclasses.field(default_factory=dict)
+    monitor: Callable[[int], None] | None = None
 
 
 def _stages(config: Config) -> tuple[StageConfig, ...]:
@@ -142,7 +144,8 @@ def _stages(config: Config) -> tuple[StageConfig, ...]:
 def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, resume: bool = False,
           max_frames: int | None = None, stream: str | None = None, method: str | None = None,
           source=None, source_val=None, target=None, show_progress: bool = True,
-          batching: Any = batches, clock: asynchronous.Clock | None = None) -> dict:
+          batching: Any = batches, clock: asynchronous.Clock | None = None,
+          monitor: Callable[[int], None] | None = None) -> dict:
     """Runs the online adaptation (or "only source" with adapt.updates=false) and protocols 1-3.
 
     With `stages`, the domains are visited in order (S -> T1 -> T2); the train state and both
@@ -151,7 +154,8 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
     Writes metrics.json, curve.jsonl, table.md, a TensorBoard log and pictures into `out_dir`, and
     checkpoints of the whole online state every `adapt.checkpoint_every` frames (and on SIGTERM /
     SIGINT). Returns the metrics object. `clock` times the asynchronous mode's arrivals
-    (default: the wall clock).
+    (default: the wall clock); `monitor`, when given, is called with the global frame count
+    after every consumed online frame (benchmarks/soak.py samples memory and disk with it).
 
     `batching` provides `make_target_buffer`, `target_item`, `assemble_batch` and `batch_spec`
     with the signatures of codeps_jax.batches (the default, the method): a hook for experiments
@@ -173,6 +177,7 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
                      ckpt_root, batching,
                      compile_ahead=not (resume and latest_run(ckpt_root) is not None))
     run.clock = clock or asynchronous.RealClock()
+    run.monitor = monitor
     if resume:
         _restore(run)
     with _CaughtSignals() as signals:
@@ -436,6 +441,8 @@ def _synchronous_frames(run: _Run, step_fn: Callable | None, stage: StageConfig,
         if (run.position % config.adapt.checkpoint_every == 0 or run.position == n_adapt
                 or signals.received is not None):
             _checkpoint(run, run.stage_index, run.position, tag)
+        if run.monitor is not None:
+            run.monitor(tag)
         if signals.received is not None:
             raise _Stop()
 
@@ -557,6 +564,8 @@ def _asynchronous_frames(run: _Run, step_fn: Callable, stage: StageConfig,
                 _, state = worker.published()
                 count()
                 _checkpoint(run, run.stage_index, run.position, tag, lock=lock, state=state)
+            if run.monitor is not None:
+                run.monitor(tag)
             if signals.received is not None:
                 raise _Stop()
     finally:
@@ -714,8 +723,10 @@ def _feature_dim(net, variables, hw) -> int:
 
 def _write_pictures(out_dir, initial, ema, stats, target, hw, n_adapt, n_total, predict_fn,
                     count=3) -> None:
-    """Predictions of the initial and the adapted model on frames of protocol 2, as pictures."""
-    picks = np.unique(np.linspace(n_adapt, n_total - 1, count).round().astype(int))
+    """Predictions of the initial and the adapted model on frames of protocol 2 (of the whole
+    stream when every frame was adapted on), as pictures."""
+    first = n_adapt if n_adapt < n_total else 0
+    picks = np.unique(np.linspace(first, n_total - 1, count).round().astype(int))
     shown, images, before, after = [], [], [], []
     for i in picks:
         try:

@@ -429,3 +429,11 @@ def test_a_full_disk_stops_the_run_with_one_line_and_keeps_the_last_checkpoint(m
     _adapt(model, tmp_path / "b", Fakes(), monkeypatch, resume=True)
     for name in ("metrics.json", "curve.jsonl"):
         assert (tmp_path / "a" / name).read_text() == (tmp_path / "b" / name).read_text(), name
+
+
+def test_a_run_that_adapts_on_every_frame_has_no_protocol_2_and_finishes(model, tmp_path,
+                                                                         monkeypatch):
+    """adapt.adapt_fraction = 1: no held-out frames; the pictures come from the stream itself."""
+    m = _adapt(model, tmp_path, Fakes(), monkeypatch, "adapt.adapt_fraction=1.0")
+    assert m["protocol_1"]["frames"] == N and m["protocol_2"]["frames"] == 0
+    assert (tmp_path / "metrics.json").is_file()
