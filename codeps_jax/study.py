@@ -48,7 +48,7 @@ INTERVAL = "Student t, 95 %, over the (pretraining, stream) pairs"
 
 # The paper's differences to "only source" on KITTI-360 sequence 10 (Tables II and III; AbsRel and
 # RMSE from Table II, mIoU and PQ from Table III), for the forest plot: {arm: {(protocol, metric):
-# value}}. "online_only" is the paper's "online image" (1/0/0).
+# value}}. "online_only" is Table II's "online image" (1/0/0).
 PAPER_DIFFERENCES: dict[str, dict[tuple[str, str], float]] = {
     "codeps": {("protocol_1", "miou"): 1.08, ("protocol_1", "pq"): 0.90,
                ("protocol_1", "abs_rel"): -0.13, ("protocol_1", "rmse"): -0.87,
@@ -56,12 +56,14 @@ PAPER_DIFFERENCES: dict[str, dict[tuple[str, str], float]] = {
                ("protocol_2", "abs_rel"): -0.18, ("protocol_2", "rmse"): -2.33,
                ("protocol_3", "miou"): 0.03, ("protocol_3", "pq"): 0.57,
                ("protocol_3", "abs_rel"): 0.02, ("protocol_3", "rmse"): 1.22},
-    "online_only": {("protocol_1", "miou"): 1.28, ("protocol_1", "pq"): 0.86,
-                    ("protocol_1", "abs_rel"): -0.08, ("protocol_1", "rmse"): 0.27,
-                    ("protocol_2", "miou"): 3.77, ("protocol_2", "pq"): 0.87,
+    "online_only": {("protocol_1", "abs_rel"): -0.08, ("protocol_1", "rmse"): 0.27,
                     ("protocol_2", "abs_rel"): 0.00, ("protocol_2", "rmse"): -1.84,
-                    ("protocol_3", "miou"): -0.06, ("protocol_3", "pq"): 0.64,
                     ("protocol_3", "abs_rel"): 0.38, ("protocol_3", "rmse"): 3.56},
+    # Table III's "CoDEPS (online image)": the online frame is the only target image (no target
+    # replay), source replay and mixing as in CoDEPS
+    "no_target_replay": {("protocol_1", "miou"): 1.28, ("protocol_1", "pq"): 0.86,
+                         ("protocol_2", "miou"): 3.77, ("protocol_2", "pq"): 0.87,
+                         ("protocol_3", "miou"): -0.06, ("protocol_3", "pq"): 0.64},
     "target_replay": {("protocol_1", "abs_rel"): -0.16, ("protocol_1", "rmse"): -1.71,
                       ("protocol_2", "abs_rel"): -0.18, ("protocol_2", "rmse"): -2.56,
                       ("protocol_3", "abs_rel"): 0.25, ("protocol_3", "rmse"): 2.32},

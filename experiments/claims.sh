@@ -15,7 +15,8 @@ NO_SOURCE_CE="no_source_ce=adapt.loss_weights.semantic_source=0"
 KITTI=(--set target.domain=target --set target.width=128)
 light=(--arm codeps --arm "$NO_HM" --arm "$NO_HM_REPLAY" --arm "$OWN" --arm "$NO_MIX_LOSS"
        --arm online_only --arm target_replay)
-more=(--arm random_sampling --arm dacs_classmix --arm guda
+more=(--arm "no_target_replay=adapt.batch.target_replay=0" --arm random_sampling
+      --arm dacs_classmix --arm guda
       --arm "buffers_15_8=replay_buffer.source_size=15 replay_buffer.target_size=8"
       --arm "buffers_15_8_random=replay_buffer.source_size=15 replay_buffer.target_size=8 replay_buffer.source_sampling=random replay_buffer.target_sampling=random"
       --arm "ema_0.9=adapt.ema.alpha=0.9")

@@ -3,6 +3,9 @@ the paired difference with its 95 % interval (Student t over the streams) and a 
 
   python experiments/claims_report.py runs/claims > claims_table.md
 
+Then a second table: the arms of the forgetting and camera-change analysis, each paired with
+CoDEPS itself on the same streams (arm − codeps).
+
 Verdicts, from the interval of the paired difference (arm − baseline, on the same streams):
 - "better" / "worse" claims: holds when the interval excludes 0 in the claimed direction, does not
   hold when it excludes 0 in the other, cannot tell when it holds 0;
@@ -49,6 +52,8 @@ for _folder in ("light", "kitti"):
          "target_replay", ("protocol_1.abs_rel", "protocol_2.abs_rel"), "near")
     _add("Table II: CoDEPS keeps the source depth better than target replay", _folder, "codeps",
          "target_replay", ("protocol_3.abs_rel",), "better")
+_add("Table III: target replay beats the online image alone on the held-out target (P2)",
+     "light", "codeps", "no_target_replay", ("protocol_2.miou", "protocol_2.pq"), "better")
 _add("Table III: CoDEPS (diversity + RCS) beats random sampling", "light", "codeps",
      "random_sampling", ("protocol_2.miou", "protocol_2.pq", "protocol_3.miou"), "better")
 _add("Table III: CoDEPS beats DACS class-mix", "light", "codeps", "dacs_classmix",
@@ -63,6 +68,49 @@ _add("Table V: diversity + RCS beat random sampling at equal size (15 + 8)", "li
      "buffers_15_8", "buffers_15_8_random", ("protocol_2.miou", "protocol_3.miou"), "better")
 _add("Table VII: after S -> T1 -> T2 the source is kept, within 1 mIoU point", "two_targets",
      "codeps", study.BASELINE, ("protocol_3.miou",), "within 1")
+
+
+# The arms of the forgetting and camera-change analysis, each paired with CoDEPS as configured
+# (arm − codeps): what each change does to the target and to the source.
+CAUSES: list[tuple[str, str, str]] = [
+    ("light", "no_hm", "neither the source replay nor the mixes' source images histogram-matched"),
+    ("light", "no_hm_replay", "the source replay not histogram-matched (the mixes' images are)"),
+    ("light", "own_colours", "one of the two source-replay samples in its own colours (ours)"),
+    ("light", "no_mix_loss", "the mixes' loss weight 0 (no cross-domain mixing signal)"),
+    ("light", "ema_0.9", "EMA alpha 0.9 instead of 0.99 (56 updates leave 57 % of the start at 0.99)"),
+    ("light", "online_only", "no replay at all (1/0/0)"),
+    ("light", "target_replay", "no source replay (1/2/0)"),
+    ("kitti", "no_hm", "neither the source replay nor the mixes' source images histogram-matched"),
+    ("kitti", "own_colours", "one of the two source-replay samples in its own colours (ours)"),
+    ("kitti", "no_mix_loss", "the mixes' loss weight 0"),
+    ("kitti", "no_source_ce", "the source replay's semantic loss weight 0 (the mixes alone teach)"),
+    ("kitti", "confident_0.9", "pasted pseudo-labels below 0.9 confidence ignored"),
+    ("kitti", "online_only", "no replay at all (1/0/0)"),
+    ("kitti", "target_replay", "no source replay (1/2/0)"),
+]
+CAUSE_METRICS = ("protocol_1.miou", "protocol_2.miou", "protocol_3.miou", "protocol_3.pq",
+                 "protocol_1.abs_rel", "protocol_3.abs_rel")
+
+
+def causes_table(root: Path) -> str:
+    header = " | ".join(f"P{m.split('.')[0][-1]} {dict((k, h) for k, h, _ in study.METRICS)[m.split('.')[1]]}"
+                        for m in CAUSE_METRICS)
+    lines = [f"| target | arm | what changes | {header} |",
+             "|---|---|---|" + "---:|" * len(CAUSE_METRICS)]
+    cache: dict[str, list | None] = {}
+    for folder, arm, what in CAUSES:
+        if folder not in cache:
+            cache[folder] = records_of(root / folder)
+        records = cache[folder]
+        cells = []
+        for m in CAUSE_METRICS:
+            protocol, key = m.split(".")
+            d = None if records is None else study.compare(records, arm, "codeps", protocol, key)
+            cells.append("–" if d is None or d["low"] is None
+                         else study.format_difference(d, 3 if key == "abs_rel" else 2))
+        if any(c != "–" for c in cells):
+            lines.append(f"| {folder} | {arm} − codeps | {what} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def judge(d: dict, key: str, expect: str) -> str:
@@ -83,17 +131,32 @@ def judge(d: dict, key: str, expect: str) -> str:
     raise ValueError(expect)
 
 
+def records_of(folder: Path) -> list[dict] | None:
+    """The runs of the study in `folder` (its study.json), each with its metrics (read from the
+    run's run.json where study.json has none)."""
+    path = folder / "study.json"
+    if not path.is_file():
+        return None
+    runs = json.loads(path.read_text())["runs"]
+    if all("metrics" in r for r in runs):
+        return runs
+    by_key = {}
+    for record in folder.glob("runs/*/*/run.json"):
+        r = json.loads(record.read_text())
+        by_key[(r["arm"], r["key"])] = r
+    return [r if "metrics" in r else by_key[(r["arm"], r["key"])] for r in runs]
+
+
 def table(root: Path) -> str:
     lines = ["| claim | target | arm − baseline | metric | difference [95 % interval] | n | verdict |",
              "|---|---|---|---|---:|---:|---|"]
-    cache: dict[str, dict | None] = {}
+    cache: dict[str, list | None] = {}
     for claim, folder, arm, baseline, metric, expect in CLAIMS:
         if folder not in cache:
-            path = root / folder / "study.json"
-            cache[folder] = json.loads(path.read_text()) if path.is_file() else None
-        s = cache[folder]
+            cache[folder] = records_of(root / folder)
+        records = cache[folder]
         protocol, key = metric.split(".")
-        d = None if s is None else study.compare(s["runs"], arm, baseline, protocol, key)
+        d = None if records is None else study.compare(records, arm, baseline, protocol, key)
         name = f"P{protocol[-1]} {dict((k, h) for k, h, _ in study.METRICS)[key]}"
         if d is None or d["low"] is None:
             lines.append(f"| {claim} | {folder} | {arm} − {baseline} | {name} | not run | – | – |")
@@ -109,6 +172,7 @@ def main(argv=None) -> int:
     ap.add_argument("root", help="the studies' folder (experiments/claims.sh's OUT)")
     args = ap.parse_args(argv)
     print(table(Path(args.root)))
+    print(causes_table(Path(args.root)))
     return 0
 
 
