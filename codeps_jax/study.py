@@ -23,10 +23,12 @@ import math
 import os
 import shlex
 import time
+from importlib import resources
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
 import numpy as np
+import yaml
 
 from codeps_jax.config import Config, from_dict, to_dict
 from codeps_jax.errors import ConfigError
@@ -100,11 +102,6 @@ class Run:
     stream: str
     pretrain_seed: int
 
-    @property
-    def unit(self) -> tuple[int, str]:
-        """What pairs runs of different arms: the pretraining and the stream."""
-        return (self.pretrain_seed, self.stream)
-
 
 # ------------------------------------------------------------------------------- arms and grid
 
@@ -114,8 +111,6 @@ def flatten_overrides(data: Mapping, prefix: str = "") -> list[str]:
 
     Values are written as YAML flow scalars/lists, so `from_dict` parses them back to themselves.
     """
-    import yaml
-
     out = []
     for key, value in data.items():
         dotted = f"{prefix}{key}"
@@ -130,10 +125,6 @@ def flatten_overrides(data: Mapping, prefix: str = "") -> list[str]:
 def shipped_arm(name: str) -> Arm:
     """An arm by name: "codeps" (the method as configured), "only_source", or a shipped ablation
     config (`configs/ablations/NAME.yaml`: its keys but `base` and `method` become overrides)."""
-    from importlib import resources
-
-    import yaml
-
     if name == "codeps":
         return Arm("codeps")
     if name == BASELINE:
