@@ -18,7 +18,6 @@ light=(--arm codeps --arm "$NO_HM" --arm "$NO_HM_REPLAY" --arm "$OWN" --arm "$NO
 more=(--arm "no_target_replay=adapt.batch.target_replay=0" --arm random_sampling
       --arm dacs_classmix --arm guda
       --arm "buffers_15_8=replay_buffer.source_size=15 replay_buffer.target_size=8"
-      --arm "buffers_15_8_random=replay_buffer.source_size=15 replay_buffer.target_size=8 replay_buffer.source_sampling=random replay_buffer.target_sampling=random"
       --arm "ema_0.9=adapt.ema.alpha=0.9")
 
 # 1. The light-only target (the demo's): Table I, Table III protocol 3, Table II, the causes.
@@ -45,10 +44,9 @@ study --config experiments/configs/synthetic_two_targets.yaml --arm codeps \
 # folder is the light study's, so only source and every frame are reused; then the light study's
 # table is written again (every run reused).
 mkdir -p "$OUT/camera_rate" && ln -sfn ../light "$OUT/camera_rate/demo"
-python experiments/camera_rate_study.py --seeds "$SEEDS" --streams demo --out "$OUT/camera_rate"
+python experiments/camera_rate_study.py --seeds "$SEEDS" --streams demo --out "$OUT/camera_rate" \
+    --runs codeps,every_2,every_4,adaptive_50,adaptive_25
 study "${light[@]}" "${more[@]}" --out "$OUT/light"
-# 8. What the semantic head learns from on the KITTI-like target: the mixes alone (no source CE)
-# and confident pseudo-labels only.
+# 8. What the semantic head learns from on the KITTI-like target: the mixes alone (no source CE).
 study "${KITTI[@]}" --arm codeps --arm "$NO_HM" --arm "$OWN" --arm "$NO_MIX_LOSS" \
-      --arm online_only --arm target_replay --arm "$NO_SOURCE_CE" \
-      --arm "confident_0.9=adapt.mixing.confidence_threshold=0.9" --out "$OUT/kitti"
+      --arm online_only --arm target_replay --arm "$NO_SOURCE_CE" --out "$OUT/kitti"

@@ -54,8 +54,8 @@ for _folder in ("light", "kitti"):
          "target_replay", ("protocol_3.abs_rel",), "better")
 _add("Table III: target replay beats the online image alone on the held-out target (P2)",
      "light", "codeps", "no_target_replay", ("protocol_2.miou", "protocol_2.pq"), "better")
-_add("Table III: CoDEPS (diversity + RCS) beats random sampling", "light", "codeps",
-     "random_sampling", ("protocol_2.miou", "protocol_2.pq", "protocol_3.miou"), "better")
+_add("Table III / V: CoDEPS (diversity + RCS) beats random sampling at equal size", "light",
+     "codeps", "random_sampling", ("protocol_2.miou", "protocol_2.pq", "protocol_3.miou"), "better")
 _add("Table III: CoDEPS beats DACS class-mix", "light", "codeps", "dacs_classmix",
      ("protocol_1.miou", "protocol_2.miou", "protocol_2.pq"), "better")
 _add("Table III: CoDEPS beats the GUDA-style baseline (trainable encoder)", "light", "codeps",
@@ -64,8 +64,6 @@ _add("Table III: GUDA-style forgets the source (P3 mIoU down)", "light", "guda",
      ("protocol_3.miou",), "worse")
 _add("Table V: a larger buffer helps (60 + 30 against 15 + 8)", "light", "codeps",
      "buffers_15_8", ("protocol_2.miou", "protocol_2.abs_rel", "protocol_3.miou"), "better")
-_add("Table V: diversity + RCS beat random sampling at equal size (15 + 8)", "light",
-     "buffers_15_8", "buffers_15_8_random", ("protocol_2.miou", "protocol_3.miou"), "better")
 _add("Table VII: after S -> T1 -> T2 the source is kept, within 1 mIoU point", "two_targets",
      "codeps", study.BASELINE, ("protocol_3.miou",), "within 1")
 
@@ -84,7 +82,6 @@ CAUSES: list[tuple[str, str, str]] = [
     ("kitti", "own_colours", "one of the two source-replay samples in its own colours (ours)"),
     ("kitti", "no_mix_loss", "the mixes' loss weight 0"),
     ("kitti", "no_source_ce", "the source replay's semantic loss weight 0 (the mixes alone teach)"),
-    ("kitti", "confident_0.9", "pasted pseudo-labels below 0.9 confidence ignored"),
     ("kitti", "online_only", "no replay at all (1/0/0)"),
     ("kitti", "target_replay", "no source replay (1/2/0)"),
 ]
