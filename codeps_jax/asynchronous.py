@@ -92,14 +92,18 @@ class UpdateWorker:
     The queue holds at most `queue_size` items; offering to a full queue drops its oldest item
     (counted in `displaced`), so the worker always takes the newest frames and the offering thread
     never blocks. An exception in `update` stops the worker and is raised again by the next
-    `offer`, `published` or `stop` call.
+    `offer`, `published` or `stop` call. With `ready`, the worker takes no item before that
+    event is set (e.g. its update step compiling in the background): items offered meanwhile
+    displace each other as usual, so its first update is on the newest one, and `stop` does not
+    wait for it.
 
     Attributes:
       updates: updates done; infos: the `info` of each, in order; displaced: items dropped unseen.
     """
 
     def __init__(self, update: Callable[[Any, Any], tuple[Any, Any]], state: Any, *,
-                 queue_size: int = 1, name: str = "update-worker"):
+                 queue_size: int = 1, name: str = "update-worker",
+                 ready: threading.Event | None = None):
         if queue_size < 1:
             raise ValueError(f"queue_size must be >= 1, got {queue_size}")
         self._update = update
@@ -112,6 +116,7 @@ class UpdateWorker:
         self.updates = 0
         self.displaced = 0
         self.infos: list = []
+        self._ready = ready
         self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
 
     def start(self) -> "UpdateWorker":
@@ -159,6 +164,11 @@ class UpdateWorker:
             raise RuntimeError("the update worker failed") from self._error
 
     def _loop(self) -> None:
+        while self._ready is not None and not self._ready.wait(0.05):
+            with self._cond:
+                if self._stopping:
+                    self._queue.clear()
+                    return
         while True:
             with self._cond:
                 while not self._queue and not self._stopping:

@@ -101,6 +101,9 @@ class _Run:
       timing: seconds of this process's predictions and updates, the asynchronous mode's lags.
       steps_ahead: {stage index: its update step}, compiled before the state existed.
       monitor: called with the global frame count after each consumed frame (see `adapt`).
+      deferred_compile: (step, its argument shapes) of the asynchronous mode's first stage,
+        compiled in the background once the first frame is predicted; started: when the run
+        began (`time.perf_counter`), for the start-up times of timing.json.
     """
 
     config: Config
@@ -132,6 +135,8 @@ class _Run:
         "prediction_s": [], "update_s": [], "lag_s": [], "displaced": 0})
     steps_ahead: dict = dataclasses.field(default_factory=dict)
     monitor: Callable[[int], None] | None = None
+    deferred_compile: tuple | None = None
+    started: float = 0.0
 
 
 def _stages(config: Config) -> tuple[StageConfig, ...]:
@@ -165,6 +170,7 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
     never to metrics.json, which stays a deterministic function of the run in the synchronous
     modes; metrics.json gains `updates` and `update_fraction` with any schedule but the default.
     """
+    started = time.perf_counter()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     stages = _stages(config)
@@ -177,7 +183,7 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
                      ckpt_root, batching,
                      compile_ahead=not (resume and latest_run(ckpt_root) is not None))
     run.clock = clock or asynchronous.RealClock()
-    run.monitor = monitor
+    run.monitor, run.started = monitor, started
     if resume:
         _restore(run)
     with _CaughtSignals() as signals:
@@ -262,11 +268,16 @@ def _start_run(config: Config, net: CoDEPSNet, variables: dict, method: str,
         source = source if source is not None else open_data(config.source, config.cache_dir)
         hw_s = config.source.hw or first_hw(source)
         check_size(hw_s, "source")
+    deferred = None
     if config.adapt.updates and compile_ahead:
-        log.info("compiling the update step (%dx%d target, %dx%d source)", *hw_buffer, *hw_s)
         step = _stage_step(config, net, tx, stages[0])
-        batch = batches.abstract_batch(batching.batch_spec(config, hw_buffer, hw_s))
-        step.compile_ahead(jax.eval_shape(new_state, variables), batch)
+        shapes = (jax.eval_shape(new_state, variables),
+                  batches.abstract_batch(batching.batch_spec(config, hw_buffer, hw_s)))
+        if config.adapt.asynchronous:  # compiled beside the first predictions: _asynchronous_frames
+            deferred = (step, shapes)
+        else:
+            log.info("compiling the update step (%dx%d target, %dx%d source)", *hw_buffer, *hw_s)
+            step.compile_ahead(*shapes)
         steps_ahead[0] = step
     # the step donates its state: the state gets buffers of its own, so that the caller's
     # `variables` outlive the run (the demo's ablations adapt the same model again)
@@ -288,7 +299,8 @@ def _start_run(config: Config, net: CoDEPSNet, variables: dict, method: str,
                 p1=new_metrics(), ckpt_root=ckpt_root, n_frames=sum(t.frames for t in streams),
                 offsets=np.cumsum([0] + [t.adapt_frames for t in streams]),  # global frame tags
                 batching=batching, schedule=schedule,
-                frame_predict=make_frame_predict(net, config), steps_ahead=steps_ahead)
+                frame_predict=make_frame_predict(net, config), steps_ahead=steps_ahead,
+                deferred_compile=deferred)
 
 
 def _restore(run: _Run) -> None:
@@ -514,16 +526,37 @@ def _asynchronous_frames(run: _Run, step_fn: Callable, stage: StageConfig,
     config, n_adapt = run.config, run.streams[run.stage_index].adapt_frames
     lock = threading.Lock()
     domain = stage.target.domain or "target"
+    # the deferred step compiles in a thread of its own once the first frame is predicted; the
+    # worker takes its first frame when it is ready (frames keep being predicted meanwhile)
+    compiling: list = []
+    ready = None if run.deferred_compile is None else threading.Event()
 
     def update(state, sample):  # the worker thread
+        if run.deferred_compile is not None:
+            raise RuntimeError("compiling the update step failed (see the log)")
         with lock:
             batch = run.batching.assemble_batch(sample, run.target_buffer, run.source_buffer, config)
         t = time.perf_counter()
         state, out = step_fn(state, batch)
         out = jax.device_get({k: out[k] for k in ("loss", "accepted", "gated")})
+        if "first_update_s" not in run.timing:
+            run.timing["first_update_s"] = time.perf_counter() - run.started
+            run.timing["predicted_before_first_update"] = len(run.timing["prediction_s"])
         return state, dict(out, seconds=time.perf_counter() - t)
 
-    worker = asynchronous.UpdateWorker(update, run.state, queue_size=config.adapt.queue_size)
+    def compile_deferred() -> None:
+        step, shapes = run.deferred_compile
+        log.info("compiling the update step beside the predictions")
+        try:
+            step.compile_ahead(*shapes)
+        except Exception:  # the worker's first update reports it; the main thread raises it
+            log.exception("compiling the update step failed")
+        else:
+            run.deferred_compile = None
+        ready.set()
+
+    worker = asynchronous.UpdateWorker(update, run.state, queue_size=config.adapt.queue_size,
+                                       ready=ready)
     arrivals = asynchronous.Arrivals(config.adapt.fps, run.clock)
     first, t0, done_here = run.position, time.perf_counter(), 0
     frames_before, updates_before = run.schedule.frames, run.schedule.updates
@@ -543,6 +576,12 @@ def _asynchronous_frames(run: _Run, step_fn: Callable, stage: StageConfig,
             if sample is not None:
                 version, state = worker.published()
                 out = _predict_frame(run, state, sample)
+                if "first_prediction_s" not in run.timing:
+                    run.timing["first_prediction_s"] = time.perf_counter() - run.started
+                if run.deferred_compile is not None and not compiling:
+                    compiling.append(threading.Thread(target=compile_deferred,
+                                                      name="compile-update-step", daemon=True))
+                    compiling[0].start()
                 run.p1.update(out, sample)
                 item = run.batching.target_item(sample, run.streams[0].hw, config)
                 with lock:
@@ -674,7 +713,9 @@ def timing_summary(run: _Run) -> dict:
     """This process's timings (a resumed run times only its own frames): medians of the
     separate predictions and of the updates in milliseconds (the first call of each, which
     compiles, left out and given as `*_first_ms`), their counts, and in the asynchronous mode
-    how late the main thread took frames and how many the worker missed."""
+    how late the main thread took frames, how many the worker missed, and the start: seconds
+    from the run's start to its first prediction and to its first update, and how many frames
+    were predicted before that update."""
     t = run.timing
     first = lambda seconds: 1000.0 * seconds[0] if seconds else None
     out = {"method": run.method, "schedule": run.config.adapt.schedule.kind,
@@ -687,7 +728,10 @@ def timing_summary(run: _Run) -> dict:
     if run.config.adapt.asynchronous:
         lags = t["lag_s"]
         out.update(lag_ms_median=_median_ms(lags), lag_ms_max=1000.0 * max(lags) if lags else None,
-                   late_frames=sum(1 for v in lags if v > 0), displaced_frames=t["displaced"])
+                   late_frames=sum(1 for v in lags if v > 0), displaced_frames=t["displaced"],
+                   first_prediction_s=t.get("first_prediction_s"),
+                   first_update_s=t.get("first_update_s"),
+                   predicted_before_first_update=t.get("predicted_before_first_update"))
     return out
 
 

@@ -59,7 +59,8 @@ class Fakes:
     update count; the online predict checks that all of them carry one count (no torn state),
     records which frame it saw with which count, and its features tell frames apart."""
 
-    def __init__(self, signal_at: int | None = None, block_first_update: bool = False):
+    def __init__(self, signal_at: int | None = None, block_first_update: bool = False,
+                 compile_until: int | None = None):
         self.seen: list[tuple[int, float]] = []     # (grey level // 10, parameter version)
         self.stepped: list[int] = []
         self.signal_at = signal_at
@@ -67,6 +68,10 @@ class Fakes:
         self.threads: set[str] = set()
         self.ahead: list[tuple] = []  # the shapes each update step was compiled from, ahead
         self.called: list[tuple] = []  # the shapes of the arguments of its first call
+        # a compile ahead that lasts until frame `compile_until` has been predicted
+        self.compile_until = compile_until
+        self.compiled = threading.Event()
+        self.compile_gate = threading.Event()
 
     def outputs(self, frame_t, v):
         level = float(np.mean(np.asarray(frame_t)))
@@ -89,6 +94,8 @@ class Fakes:
                 self.block.set()
             if self.signal_at is not None and frame == self.signal_at:
                 os.kill(os.getpid(), signal.SIGTERM)
+            if self.compile_until is not None and frame == self.compile_until:
+                self.compile_gate.set()
             out = self.outputs(triplet[1], v)
             out["pose_prev"] = np.eye(4, dtype=np.float32)[None]
             return out
@@ -119,7 +126,13 @@ class Fakes:
                    for k, v in out.items()}
             return relabel(state), out
 
-        step.compile_ahead = lambda *shapes: self.ahead.append(shapes)
+        def compile_ahead(*shapes):
+            if self.compile_until is not None:
+                assert self.compile_gate.wait(60)
+            self.ahead.append(shapes)
+            self.compiled.set()
+
+        step.compile_ahead = compile_ahead
         return step
 
 
@@ -437,3 +450,39 @@ def test_a_run_that_adapts_on_every_frame_has_no_protocol_2_and_finishes(model, 
     m = _adapt(model, tmp_path, Fakes(), monkeypatch, "adapt.adapt_fraction=1.0")
     assert m["protocol_1"]["frames"] == N and m["protocol_2"]["frames"] == 0
     assert (tmp_path / "metrics.json").is_file()
+
+
+def test_asynchronous_predicts_while_the_update_step_compiles(model, tmp_path, monkeypatch):
+    """The asynchronous start: the first frames are predicted, scored and offered to the target
+    buffer by the pretrained model while the update step compiles (here: until frame 4 has been
+    predicted); every frame is predicted exactly once, in order; timing.json says when the first
+    prediction and the first update came and how many frames were predicted before it."""
+    fakes = Fakes(compile_until=4)
+    m = _adapt(model, tmp_path, fakes, monkeypatch, "adapt.asynchronous=true", "adapt.fps=10",
+               clock=ManualClock())
+    assert [f for f, _ in fakes.seen] == list(range(N_ADAPT))
+    assert all(v == 0.0 for f, v in fakes.seen if f <= 4)  # the pretrained model: no update yet
+    # the first update is on the newest frame offered when the compile ended (frame 4's
+    # prediction ends the compile before frame 4 is offered): frames 0-2 were displaced unseen
+    assert len(fakes.ahead) == 1 and fakes.stepped and fakes.stepped[0] == 3
+    assert m["protocol_1"]["frames"] == N_ADAPT
+    timing = json.loads((tmp_path / "timing.json").read_text())
+    assert timing["predicted_before_first_update"] >= 5
+    assert 0 < timing["first_prediction_s"] < timing["first_update_s"]
+
+
+def test_asynchronous_start_then_sigterm_resumes(model, tmp_path, monkeypatch):
+    """A SIGTERM while the step is still compiling (frame 2; the compile ends at frame 4): the
+    checkpoint holds the pretrained state, and the resumed run predicts each remaining frame
+    once and updates."""
+    over = ("adapt.asynchronous=true",)
+    starting = Fakes(signal_at=2, compile_until=4)
+    with pytest.raises(UserError, match="interrupted"):
+        _adapt(model, tmp_path, starting, monkeypatch, *over, clock=ManualClock())
+    starting.compile_gate.set()  # the abandoned compile thread ends
+    assert starting.stepped == []  # stopped before the step was ready: no update
+    assert latest_run(tmp_path / "checkpoints").name == "frame_000003"
+    resumed = Fakes()
+    m = _adapt(model, tmp_path, resumed, monkeypatch, *over, resume=True, clock=ManualClock())
+    assert [f for f, _ in resumed.seen] == list(range(3, N_ADAPT))
+    assert m["protocol_1"]["frames"] == N_ADAPT and m["updates"] >= 1
