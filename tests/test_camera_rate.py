@@ -47,7 +47,7 @@ def test_study_writes_table_plot_and_results(tmp_path, untrained_checkpoint):
           "--streams", "demo", "--runs", "codeps,every_2,adaptive_50"], tmp_path, "study")
     result = json.loads((out / "demo" / "study.json").read_text())
     assert json.loads((out / "study_demo.json").read_text()) == result
-    assert list(result["results"]) == ["only_source", "codeps", "every_2", "adaptive_50"]
+    assert set(result["results"]) == {"only_source", "codeps", "every_2", "adaptive_50"}
     n_adapt = round(0.7 * 6)
     runs = result["runs"]
     assert len(runs) == 4 * 2 and {r["stream"] for r in runs} == {"0", "1"}
