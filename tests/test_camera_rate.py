@@ -43,12 +43,12 @@ def test_study_writes_table_plot_and_results(tmp_path, untrained_checkpoint):
     out = tmp_path / "study"
     _run([ROOT / "experiments" / "camera_rate_study.py", "--out", out, "--config",
           ROOT / "configs" / "synthetic_tiny.yaml", "--checkpoint", untrained_checkpoint,
-          "--cache", tmp_path / "cache", "--set", "target.num_frames=6", "--seeds", "2",
+          "--cache", tmp_path / "cache", "--set", "target.num_frames=8", "--seeds", "2",
           "--streams", "demo", "--runs", "codeps,every_2,adaptive_50"], tmp_path, "study")
     result = json.loads((out / "demo" / "study.json").read_text())
     assert json.loads((out / "study_demo.json").read_text()) == result
     assert set(result["results"]) == {"only_source", "codeps", "every_2", "adaptive_50"}
-    n_adapt = round(0.7 * 6)
+    n_adapt = round(0.7 * (8 - 2))  # a synthetic stream of n frames has n - 2 triplets
     runs = result["runs"]
     assert len(runs) == 4 * 2 and {r["stream"] for r in runs} == {"0", "1"}
     for r in runs:
