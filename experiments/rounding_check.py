@@ -36,7 +36,8 @@ def rows(a: dict, b: dict, arms: list[str] | None = None) -> list[dict]:
                 shift = db["mean"] - da["mean"]
                 out.append({"arm": arm, "metric": cell, "what": what, "mean_a": da["mean"],
                             "mean_b": db["mean"], "shift": shift, "half_interval_a": half,
-                            "shift_over_half": abs(shift) / half if half > 0 else None})
+                            # no spread (e.g. only source on the shared source split): no ratio
+                            "shift_over_half": abs(shift) / half if half > 1e-9 else None})
     return out
 
 
