@@ -114,7 +114,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
 
     p = add("study", "Repeated, paired runs: arms x target streams, each paired with only source; "
-                     "95 % intervals of the differences.")
+                     "95-percent intervals of the differences.")
     p.add_argument("--config", default=None, help="config (default: the packaged synthetic_demo.yaml)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override of the study's config, for every arm (repeatable)")

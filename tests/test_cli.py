@@ -257,7 +257,7 @@ def test_pretrain_init_hands_the_checkpoint_to_pretraining(tmp_path, capsys, mon
 def test_help_has_examples(capsys):
     code, out, _ = run_main(capsys, "--help")
     assert code == 0 and "codeps-jax demo" in out
-    for command in ("demo", "render", "pretrain", "adapt", "evaluate", "predict", "convert"):
+    for command in ("demo", "study", "render", "pretrain", "adapt", "evaluate", "predict", "convert"):
         code, out, _ = run_main(capsys, command, "--help")
         assert code == 0 and "example" in out and f"codeps-jax {command}" in out
 
