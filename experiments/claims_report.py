@@ -4,7 +4,8 @@ the paired difference with its 95 % interval (Student t over the streams) and a 
   python experiments/claims_report.py runs/claims > claims_table.md
 
 Then a second table: the arms of the forgetting and camera-change analysis, each paired with
-CoDEPS itself on the same streams (arm − codeps).
+CoDEPS itself on the same streams (arm − codeps); and a third: CoDEPS − only source on the light
+target under three pretrainings (seeds 0 and 1, and seed 0 under another float rounding).
 
 Verdicts, from the interval of the paired difference (arm − baseline, on the same streams):
 - "better" / "worse" claims: holds when the interval excludes 0 in the claimed direction, does not
@@ -110,6 +111,41 @@ def causes_table(root: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
+# The pretrainings behind the light target's CoDEPS − only source: seeds 0 and 1 (light_pretrain)
+# and seed 0 compiled with XLA's LLVM level 1 (light_llvm1: another rounding, so another model),
+# labelled 101 here.
+PRETRAININGS = (("light_pretrain", None), ("light_llvm1", 101))
+PRETRAINING_METRICS = ("protocol_1.miou", "protocol_1.pq", "protocol_1.abs_rel",
+                       "protocol_2.miou", "protocol_2.pq", "protocol_2.abs_rel",
+                       "protocol_3.miou", "protocol_3.pq", "protocol_3.abs_rel")
+
+
+def pretraining_table(root: Path) -> str:
+    """CoDEPS − only source on the light target per pretraining, the interval over all (pretraining,
+    stream) pairs, and the interval over the pretrainings' means (n = pretrainings)."""
+    records = []
+    for folder, label in PRETRAININGS:
+        runs = records_of(root / folder)
+        if runs is None:
+            return ""
+        records += [dict(r, pretrain_seed=label) if label is not None else r for r in runs]
+    lines = ["| metric | per pretraining (0, 1, 0 at LLVM 1) | over the pairs | n | over the "
+             "pretrainings' means | n |", "|---|---|---:|---:|---:|---:|"]
+    for m in PRETRAINING_METRICS:
+        protocol, key = m.split(".")
+        d = study.compare(records, "codeps", study.BASELINE, protocol, key)
+        if d is None or "per_pretraining_mean" not in d:
+            continue
+        decimals = 3 if key == "abs_rel" else 2
+        means = [d["per_pretraining_mean"][k] for k in sorted(d["per_pretraining_mean"], key=int)]
+        over = study.summarize(means)
+        name = f"P{protocol[-1]} {dict((k, h) for k, h, _ in study.METRICS)[key]}"
+        lines.append(f"| {name} | " + ", ".join(f"{v:+.{decimals}f}" for v in means)
+                     + f" | {study.format_difference(d, decimals)} | {d['n']} | "
+                     f"{study.format_difference(over, decimals)} | {over['n']} |")
+    return "\n".join(lines) + "\n"
+
+
 def judge(d: dict, key: str, expect: str) -> str:
     higher = dict((k, h) for k, _, h in study.METRICS)[key]
     sign = 1.0 if higher else -1.0  # the difference in the metric's good direction
@@ -170,6 +206,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     print(table(Path(args.root)))
     print(causes_table(Path(args.root)))
+    print(pretraining_table(Path(args.root)))
     return 0
 
 
