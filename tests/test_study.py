@@ -262,3 +262,23 @@ def test_claims_table_reads_the_studies(tmp_path):
                if "Table I" in line and "| light |" in line and "P1 mIoU" in line)
     assert "+2.20" in row and row.endswith("| 5 | holds |")
     assert "| kitti | codeps − only_source | P1 mIoU | not run |" in text
+
+
+def test_claims_pretraining_table_gives_the_interval_over_the_pretrainings(tmp_path):
+    report = _experiment("claims_report")
+
+    def records(seed, shift):
+        return [{"arm": a, "stream": s, "pretrain_seed": seed, "key": f"{a}{s}{seed}",
+                 "metrics": {"protocol_1": {"miou": 40.0 + i + (shift + 0.1 * i if a == "codeps" else 0)}}}
+                for a in ("only_source", "codeps") for i, s in enumerate("012")]
+
+    for folder, runs in (("light_pretrain", records(0, 1.0) + records(1, 2.0)),
+                         ("light_llvm1", records(0, 3.0))):
+        (tmp_path / folder).mkdir()
+        (tmp_path / folder / "study.json").write_text(json.dumps({"runs": runs}))
+    row = next(line for line in report.pretraining_table(tmp_path).splitlines()
+               if line.startswith("| P1 mIoU"))
+    # per pretraining: shift + mean(0, 0.1, 0.2) = 1.1, 2.1, 3.1; over the three means: t, df 2
+    mean, low, high = study.t_interval([1.1, 2.1, 3.1])
+    assert "+1.10, +2.10, +3.10" in row and "| 9 |" in row and row.endswith("| 3 |")
+    assert f"[{low:+.2f}, {high:+.2f}]" in row
