@@ -71,20 +71,21 @@ _add("Table VII: after S -> T1 -> T2 the source is kept, within 1 mIoU point", "
 
 # The arms of the forgetting and camera-change analysis, each paired with CoDEPS as configured
 # (arm − codeps): what each change does to the target and to the source.
-CAUSES: list[tuple[str, str, str]] = [
-    ("light", "no_hm", "neither the source replay nor the mixes' source images histogram-matched"),
-    ("light", "no_hm_replay", "the source replay not histogram-matched (the mixes' images are)"),
-    ("light", "own_colours", "one of the two source-replay samples in its own colours (ours)"),
-    ("light", "no_mix_loss", "the mixes' loss weight 0 (no cross-domain mixing signal)"),
-    ("light", "ema_0.9", "EMA alpha 0.9 instead of 0.99 (56 updates leave 57 % of the start at 0.99)"),
-    ("light", "online_only", "no replay at all (1/0/0)"),
-    ("light", "target_replay", "no source replay (1/2/0)"),
-    ("kitti", "no_hm", "neither the source replay nor the mixes' source images histogram-matched"),
-    ("kitti", "own_colours", "one of the two source-replay samples in its own colours (ours)"),
-    ("kitti", "no_mix_loss", "the mixes' loss weight 0"),
-    ("kitti", "no_source_ce", "the source replay's semantic loss weight 0 (the mixes alone teach)"),
-    ("kitti", "online_only", "no replay at all (1/0/0)"),
-    ("kitti", "target_replay", "no source replay (1/2/0)"),
+WHAT_CHANGES = {
+    "no_hm": "neither the source replay nor the mixes' source images histogram-matched",
+    "no_hm_replay": "the source replay not histogram-matched (the mixes' images are)",
+    "own_colours": "one of the two source-replay samples in its own colours (ours)",
+    "no_mix_loss": "the mixes' loss weight 0 (no cross-domain mixing signal)",
+    "no_source_ce": "the source replay's semantic loss weight 0 (the mixes alone teach)",
+    "ema_0.9": "EMA alpha 0.9 instead of 0.99 (56 updates leave 57 % of the start at 0.99)",
+    "online_only": "no replay at all (1/0/0)",
+    "target_replay": "no source replay (1/2/0)",
+}
+CAUSES: list[tuple[str, str]] = [
+    *[("light", arm) for arm in ("no_hm", "no_hm_replay", "own_colours", "no_mix_loss", "ema_0.9",
+                                 "online_only", "target_replay")],
+    *[("kitti", arm) for arm in ("no_hm", "own_colours", "no_mix_loss", "no_source_ce",
+                                 "online_only", "target_replay")],
 ]
 CAUSE_METRICS = ("protocol_1.miou", "protocol_2.miou", "protocol_3.miou", "protocol_3.pq",
                  "protocol_1.abs_rel", "protocol_3.abs_rel")
@@ -96,7 +97,7 @@ def causes_table(root: Path) -> str:
     lines = [f"| target | arm | what changes | {header} |",
              "|---|---|---|" + "---:|" * len(CAUSE_METRICS)]
     cache: dict[str, list | None] = {}
-    for folder, arm, what in CAUSES:
+    for folder, arm in CAUSES:
         if folder not in cache:
             cache[folder] = records_of(root / folder)
         records = cache[folder]
@@ -107,7 +108,8 @@ def causes_table(root: Path) -> str:
             cells.append("–" if d is None or d["low"] is None
                          else study.format_difference(d, 3 if key == "abs_rel" else 2))
         if any(c != "–" for c in cells):
-            lines.append(f"| {folder} | {arm} − codeps | {what} | " + " | ".join(cells) + " |")
+            lines.append(f"| {folder} | {arm} − codeps | {WHAT_CHANGES[arm]} | "
+                         + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
