@@ -131,6 +131,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="one pretraining per seed (config key seed); every arm runs on every one")
     p.add_argument("--checkpoint", default=None, metavar="DIR",
                    help="adapt this model instead of pretraining (one pretraining seed only)")
+    p.add_argument("--keep-models", action="store_true",
+                   help="keep each run's adapted model (runs/<arm>/<run>/adapted; by default "
+                        "only its metrics, curve, pictures and logs are kept)")
     p.add_argument("--cache", default=None, help="cache (default ~/.cache/codeps_jax)")
     p.add_argument("--out", required=True, help="the study's folder (an existing one is continued)")
 
@@ -419,7 +422,8 @@ def cmd_study(args) -> int:
                            arms, study.parse_seeds(args.seeds), _writable(args.out),
                            _writable(str(cache)), pretrain_seeds=pretrain_seeds,
                            stream_sets=stream_sets,
-                           checkpoint=Path(args.checkpoint) if args.checkpoint else None)
+                           checkpoint=Path(args.checkpoint) if args.checkpoint else None,
+                           keep_models=args.keep_models)
     print(study.format_study_table(result))
     print(f"study in {args.out} (study.json, table.md, study.png; each run under runs/)")
     return 0

@@ -85,10 +85,14 @@ def run_study_job(config_path: str | Path, overrides: Sequence[str], arms: Seque
                   streams: Sequence[str], out: Path, cache: Path, *,
                   pretrain_seeds: Sequence[int] = (0,),
                   stream_sets: Sequence[str] = ("target.seed={}",),
-                  checkpoint: Path | None = None) -> dict:
+                  checkpoint: Path | None = None, keep_models: bool = False) -> dict:
     """`codeps-jax study`: the arms on every stream (see codeps_jax.study), each run an online
     adaptation of the pretrained model of its pretraining seed (made once per seed and cached,
-    from the study's config with `seed` set to it) or of `checkpoint`."""
+    from the study's config with `seed` set to it) or of `checkpoint`.
+
+    A finished run's resumable checkpoints are deleted (a study redoes an unfinished run from
+    its start), and so is its adapted model unless `keep_models`: hundreds of MB a run, where a
+    study has dozens of runs."""
     config = load_config(config_path, overrides)
     config = dataclasses.replace(config, cache_dir=str(cache / "data"))
     models: dict[int, tuple] = {}
@@ -105,7 +109,13 @@ def run_study_job(config_path: str | Path, overrides: Sequence[str], arms: Seque
 
     def adapt_run(cfg: Config, folder: Path, run: study.Run) -> dict:
         net, variables = model_of(run.pretrain_seed)
-        return online.adapt(cfg, net, variables, folder, method=run.arm.name, show_progress=False)
+        shutil.rmtree(folder, ignore_errors=True)  # what an interrupted attempt left
+        metrics = online.adapt(cfg, net, variables, folder, method=run.arm.name,
+                               show_progress=False)
+        shutil.rmtree(folder / "checkpoints", ignore_errors=True)
+        if not keep_models:
+            shutil.rmtree(folder / "adapted", ignore_errors=True)
+        return metrics
 
     return study.run_study(config, arms, streams, out, run_fn=adapt_run,
                            pretrain_seeds=pretrain_seeds, stream_sets=stream_sets,

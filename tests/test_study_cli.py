@@ -50,6 +50,11 @@ def test_a_killed_study_continues_and_a_repeated_one_reuses_its_runs(tmp_path, u
     assert d["values"] == pytest.approx([by_run["codeps", s] - by_run["only_source", s]
                                          for s in "01"])
     assert "| codeps |" in resumed.stdout
+    # a finished run keeps its results, not its checkpoints or adapted model (a study has dozens)
+    for r in result["runs"]:
+        folder = out / r["folder"]
+        assert (folder / "metrics.json").is_file() and (folder / "curve.jsonl").is_file()
+        assert not (folder / "checkpoints").exists() and not (folder / "adapted").exists()
 
     again = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr[-3000:]
