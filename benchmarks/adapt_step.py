@@ -35,18 +35,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from codeps_jax import host_memory, program_cache, steps
 from codeps_jax.classes import NUM_CLASSES
 from codeps_jax.config import Config
 from codeps_jax.data.sample import Sample
+from codeps_jax.evaluation.protocols import ProtocolMetrics
+from codeps_jax.method import adaptation, image_ops
 from codeps_jax.models.codeps import CoDEPSNet
-from codeps_jax.models.conv import IMPLEMENTATIONS, conv_implementation
-from codeps_jax.online import make_update_step
-from codeps_jax.evaluation import ProtocolMetrics
-from codeps_jax.batches import (abstract_batch, assemble_batch, batch_spec, make_target_buffer,
+from codeps_jax.online.run import make_update_step
+from codeps_jax.runtime import host_memory, program_cache
+from codeps_jax.runtime.conv import IMPLEMENTATIONS, conv_implementation
+from codeps_jax.online.batches import (abstract_batch, assemble_batch, batch_spec, make_target_buffer,
                                 source_spec)
-from codeps_jax.buffers import SourceBuffer
-from codeps_jax.state import create_train_state, make_optimizer
+from codeps_jax.method.state import create_train_state, make_optimizer
+from codeps_jax.online.buffers import SourceBuffer
 
 
 def parse_hw(text):
@@ -198,9 +199,9 @@ def part_losses(net, stats, n_source: int):
 def breakdown(net, variables, batch, adapt, iters):
     """Medians of the step's parts, each jitted on its own at the step's shapes."""
     p, s = variables["params"], variables["batch_stats"]
-    online = steps.to_float(jnp.asarray(batch["online"]))[None]
-    target = steps.to_float(jnp.asarray(batch["target"]))
-    source = steps.to_float(jnp.asarray(batch["source"]))
+    online = image_ops.to_float(jnp.asarray(batch["online"]))[None]
+    target = image_ops.to_float(jnp.asarray(batch["target"]))
+    source = image_ops.to_float(jnp.asarray(batch["source"]))
     group_t = jnp.concatenate([online, target])
     m = adapt.batch.mixed
     group_s = jnp.concatenate([source[:, 1], source[:m, 1]])
@@ -220,7 +221,7 @@ def breakdown(net, variables, batch, adapt, iters):
 
     def mixing(key, src_u8, src_sem, src_k, tgt, tgt_k):
         pseudo = jnp.zeros(tgt.shape[:3], jnp.int32)
-        return steps.mixed_images(key, source_t=src_u8, source_sem=src_sem, source_k=src_k,
+        return adaptation.mixed_images(key, source_t=src_u8, source_sem=src_sem, source_k=src_k,
                                    mix_targets=tgt, mix_target_labels=pseudo, target_k=tgt_k,
                                    mixing=adapt.mixing, jitter=adapt.color_jitter)
 
@@ -290,7 +291,7 @@ def _run(args):
     # as the online loop runs it: the step compiles from the shapes of state and batch before
     # either exists, hands the compiler's memory back, then the state and the buffers are made
     folder = None
-    if args.program_cache:  # as the command line keeps it (codeps_jax.program_cache)
+    if args.program_cache:  # as the command line keeps it (codeps_jax.runtime.program_cache)
         folder = program_cache.default_folder()
         if folder is None:
             raise SystemExit("--program-cache needs the persistent compilation cache "

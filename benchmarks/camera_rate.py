@@ -29,13 +29,13 @@ import numpy as np
 
 from adapt_step import adapt_setup, commit, parse_hw, peak_rss_gb, write_json
 
-from codeps_jax import steps
-from codeps_jax.batches import assemble_batch, make_target_buffer, source_spec
-from codeps_jax.buffers import SourceBuffer
 from codeps_jax.classes import NUM_CLASSES
 from codeps_jax.data.sample import Sample
-from codeps_jax.online import make_frame_predict
-from codeps_jax.schedule import novelty
+from codeps_jax.method import adaptation
+from codeps_jax.online.batches import assemble_batch, make_target_buffer, source_spec
+from codeps_jax.online.buffers import SourceBuffer
+from codeps_jax.online.run import make_frame_predict
+from codeps_jax.online.schedule import novelty
 
 
 def _medians(fn, iters: int) -> tuple[float, float, list[float]]:
@@ -95,7 +95,7 @@ def main(argv=None):
         s = frame(100 + i)
         target.maybe_add({"frames": s.frames, "intrinsics": np.asarray(s.intrinsics, np.float32)},
                          rng.normal(size=feature_dim))
-    step = steps.make_adapt_step(net, tx, config.adapt, config.losses, config.eval)
+    step = adaptation.make_adapt_step(net, tx, config.adapt, config.losses, config.eval)
     holder = {"state": state}
 
     def update():

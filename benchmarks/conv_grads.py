@@ -7,7 +7,7 @@ A shape is "B,H,W,Cin,Cout[,k,stride]" (input size; k x k kernel, default 3x3, s
 k // 2); the default shapes are the adaptation step's at ResNet-101, 192x704 target / 256x512
 source (semantic head, decoders, the pose network's stem and stages). For each: the forward
 under `conv_implementation("xla")`, and the jitted gradient of sum(y^2) with respect to input and
-kernel under "xla" and under "auto" (which, where `models/conv.py` says so, keeps XLA's forward
+kernel under "xla" and under "auto" (which, where `runtime/conv.py` says so, keeps XLA's forward
 and takes the gradients as matmuls), with the largest relative difference of the two gradients.
 Medians over `--repeats` calls after one warm-up call (the compile), milliseconds.
 """
@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from adapt_step import commit, write_json
-from codeps_jax.models.conv import conv_general_dilated, conv_implementation
+from codeps_jax.runtime.conv import conv_general_dilated, conv_implementation
 
 DEFAULT_SHAPES = ("4,256,512,240,14;4,128,256,240,14;5,96,352,64,32;5,48,176,128,64;"
                   "10,48,176,64,64;5,24,88,256,128;10,24,88,128,128;5,192,704,16,16;"

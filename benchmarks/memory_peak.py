@@ -30,9 +30,9 @@ import jax
 import jax.numpy as jnp
 
 from adapt_step import adapt_setup, commit, parse_hw, write_json
-from codeps_jax import steps
-from codeps_jax.batches import abstract_batch, batch_spec
-from codeps_jax.models import conv
+from codeps_jax.method import adaptation, losses, prediction
+from codeps_jax.online.batches import abstract_batch, batch_spec
+from codeps_jax.runtime import conv
 
 VARIANTS = ("none", "remat_photometric", "remat_pose", "wgrad_rows")
 
@@ -124,10 +124,10 @@ def _wgrad_rows_bwd(strides, pads, residuals, dy):
 def apply_variant(name: str) -> None:
     """Patches this process's step for `--variant name` (see the module docstring)."""
     if name == "remat_photometric":
-        steps.photometric_and_smoothness = jax.checkpoint(steps.photometric_and_smoothness,
+        losses.photometric_and_smoothness = jax.checkpoint(losses.photometric_and_smoothness,
                                                           static_argnums=(6,))
     elif name == "remat_pose":
-        steps.pair_poses = jax.checkpoint(steps.pair_poses, static_argnums=(0, 4))
+        prediction.pair_poses = jax.checkpoint(prediction.pair_poses, static_argnums=(0, 4))
     elif name == "wgrad_rows":
         conv._conv_input_columns_grad.defvjp(conv._conv_input_columns_grad_fwd, _wgrad_rows_bwd)
 
@@ -145,7 +145,7 @@ def main(argv=None):
     apply_variant(args.variant)
     net, variables, config, tx, new_state = adapt_setup(args.encoder, args.source_size,
                                                         with_state=False)
-    step = steps.make_adapt_step(net, tx, config.adapt, config.losses, config.eval)
+    step = adaptation.make_adapt_step(net, tx, config.adapt, config.losses, config.eval)
     batch = abstract_batch(batch_spec(config, args.target_size, args.source_size))
     lowered = step.lower(jax.eval_shape(new_state, variables), batch)
     with tempfile.TemporaryDirectory() as dump:

@@ -26,11 +26,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from codeps_jax import metrics, steps
-from codeps_jax.checkpoint import load_model
 from codeps_jax.config import PhotometricConfig
 from codeps_jax.data import synthetic
 from codeps_jax.errors import UserError
+from codeps_jax.evaluation import metrics
+from codeps_jax.files.checkpoint import load_model
+from codeps_jax.method import losses, prediction
 
 
 def abs_rel(pred: np.ndarray, gt: np.ndarray) -> float:
@@ -75,7 +76,7 @@ def main(argv=None) -> dict:
 
     @jax.jit
     def loss(depth, T):
-        pe, _ = steps.photometric_and_smoothness(jnp.asarray(frames), depth, 1.0 / depth,
+        pe, _ = losses.photometric_and_smoothness(jnp.asarray(frames), depth, 1.0 / depth,
                                                  jnp.asarray(k), T, jax.random.PRNGKey(0),
                                                  photometric)
         return jnp.mean(pe)
@@ -101,10 +102,10 @@ def main(argv=None) -> dict:
     for ckpt in args.checkpoint:
         net, var = load_model(Path(ckpt))
         params, stats = var["params"], var["batch_stats"]
-        feats, _ = steps.encode_frames(net, params, stats, jnp.asarray(frames[:, 1]), False)
+        feats, _ = prediction.encode_frames(net, params, stats, jnp.asarray(frames[:, 1]), False)
         _, depth = net.depth(params["depth_head"], feats)
         depth = np.asarray(depth)
-        pred_T = np.asarray(steps.pair_poses(net, params, stats, jnp.asarray(frames), False)[0])
+        pred_T = np.asarray(prediction.pair_poses(net, params, stats, jnp.asarray(frames), False)[0])
         scale = float(np.median(gt_depth[..., 0][has_depth]) / np.median(depth[..., 0][has_depth]))
         row = {
             "abs_rel": abs_rel(depth, seq["depth"][ts]),

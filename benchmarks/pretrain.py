@@ -73,8 +73,8 @@ def measure(count: str, args) -> dict:
 
     processes = 1
     if args.process_id is not None:
-        from codeps_jax import distributed
         from codeps_jax.config import DistributedConfig
+        from codeps_jax.runtime import distributed
 
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
         distributed.initialize(DistributedConfig(enabled=True, coordinator=args.coordinator,
@@ -85,11 +85,11 @@ def measure(count: str, args) -> dict:
     # Its module imports jax; imported only now, after the flag.
     from adapt_step import commit, device_peak_gb, peak_rss_gb
 
-    from codeps_jax import steps
     from codeps_jax.config import LossesConfig, PretrainConfig
+    from codeps_jax.method import pretraining
+    from codeps_jax.method.state import create_train_state, make_optimizer
     from codeps_jax.models.codeps import CoDEPSNet
-    from codeps_jax.models.conv import conv_implementation
-    from codeps_jax.state import create_train_state, make_optimizer
+    from codeps_jax.runtime.conv import conv_implementation
 
     available = jax.devices()
     n = len(available) if count == "all" or processes > 1 else int(count)
@@ -103,13 +103,13 @@ def measure(count: str, args) -> dict:
     variables = net.init(k_init, args.size)
     tx = make_optimizer(1e-4)
     state = create_train_state(variables, tx=tx, trainable=tuple(variables["params"]), key=k_state)
-    step = steps.make_pretrain_step(net, tx, PretrainConfig(), LossesConfig(), devices)
+    step = pretraining.make_pretrain_step(net, tx, PretrainConfig(), LossesConfig(), devices)
     state = step.place_state(state)
     # this process's rows of the global batch (all of them in a one-process run)
     host_batch = synthetic_batch(args.batch // processes, args.size, net.num_classes,
                                  seed=jax.process_index())
 
-    from codeps_jax import distributed
+    from codeps_jax.runtime import distributed
 
     times, run = [], None
     for _ in range(args.iters + 1):  # call 0 compiles (and traces: inside the conv choice)

@@ -17,7 +17,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import numpy as np  # noqa: E402
 
 from codeps_jax.data import synthetic  # noqa: E402
-from codeps_jax.report import contact_sheet  # noqa: E402
+from codeps_jax.report.pictures import contact_sheet
 
 
 def benchmark(domain: str, frames: int, hw: tuple[int, int], seed: int = 0) -> dict:

@@ -39,14 +39,14 @@ import numpy as np
 # imported from it, not copied.
 from adapt_step import commit, parse_hw, peak_rss_gb, write_json
 
-from codeps_jax import steps
-from codeps_jax.buffers import SourceBuffer, TargetBuffer, rare_class_sample
 from codeps_jax.classes import NUM_CLASSES
 from codeps_jax.config import Config, from_dict
 from codeps_jax.data.sample import Sample
+from codeps_jax.method import adaptation
+from codeps_jax.method.state import create_train_state, make_optimizer
 from codeps_jax.models.codeps import CoDEPSNet
-from codeps_jax.batches import assemble_batch, make_target_buffer, source_spec, target_spec
-from codeps_jax.state import create_train_state, make_optimizer
+from codeps_jax.online.batches import assemble_batch, make_target_buffer, source_spec, target_spec
+from codeps_jax.online.buffers import SourceBuffer, TargetBuffer, rare_class_sample
 
 SWEEPS = ("image", "replay", "buffer", "source")
 FEATURE_DIM = 2048  # ResNet-50/101 pooled features, as the paper's target buffer sees them
@@ -108,7 +108,7 @@ def _median_min(fn, iters: int) -> tuple[float, float]:
 class AdaptStepTimer:
     """One network, one state and one jitted adapt step, timed at any image size and batch counts.
 
-    The step is `steps.make_adapt_step`, state donated, exactly as benchmarks/adapt_step.py and
+    The step is `adaptation.make_adapt_step`, state donated, exactly as benchmarks/adapt_step.py and
     the online loop build it, so a point at adapt_step.py's sizes compiles the very program that
     benchmark compiled (the persistent compilation cache, when set, serves it). The network's
     parameters do not depend on the image size, so one state serves every size, and jit's cache
@@ -123,7 +123,7 @@ class AdaptStepTimer:
         self.state = create_train_state(variables, tx=tx,
                                         trainable=self.config.adapt.trainable.modules(),
                                         key=jax.random.PRNGKey(seed + 1))
-        self.step = steps.make_adapt_step(self.net, tx, self.config.adapt, self.config.losses,
+        self.step = adaptation.make_adapt_step(self.net, tx, self.config.adapt, self.config.losses,
                                           self.config.eval)
         self.feature_dim = 2048 if encoder >= 50 else 512
         self.rng = np.random.default_rng(seed)

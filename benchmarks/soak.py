@@ -64,7 +64,7 @@ class Sampler:
     """The online loop's monitor: every `every` frames, one sample of memory and disk."""
 
     def __init__(self, out: Path, every: int):
-        from codeps_jax.run_state import list_checkpoints
+        from codeps_jax.files.run_state import list_checkpoints
 
         self.out, self.every, self.samples = out, every, []
         self._list = list_checkpoints
@@ -124,10 +124,10 @@ def main(argv=None) -> int:
     import dataclasses
     import shutil
 
-    from codeps_jax import online
     from codeps_jax.cli import enable_compilation_cache
     from codeps_jax.config import load_config
-    from codeps_jax.pretrain import build_net, initial_variables
+    from codeps_jax.jobs.pretrain import build_net, initial_variables
+    from codeps_jax.online import run as online
 
     out = Path(args.out)
     shutil.rmtree(out, ignore_errors=True)

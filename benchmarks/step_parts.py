@@ -6,7 +6,7 @@
 Times the jitted gradient of the depth and semantic heads (on frozen-encoder features of 3 target
 and 4 source-size images, as the step has them) and of the pose network (the online triplet, the
 target replay and the source replay, each its own training-mode pass), each compiled twice: with
-`codeps_jax.models.conv` as it is ("default") and with the module constants given by `--set`
+`codeps_jax.runtime.conv` as it is ("default") and with the module constants given by `--set`
 ("variant"; read at trace time, so a threshold of the "auto" lowering can be moved without editing
 the code). The four programs then run in turn, round after round, in one process, so that the
 machine's drift from minute to minute falls on both settings alike (and the order is reversed
@@ -30,13 +30,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from adapt_step import commit, parse_hw, part_losses, write_json
-from codeps_jax import steps
-from codeps_jax.models import conv
+from codeps_jax.method import image_ops
 from codeps_jax.models.codeps import CoDEPSNet
+from codeps_jax.runtime import conv
 
 
 def parse_setting(text: str) -> tuple[str, int]:
-    """"NAME=INT" -> (NAME, INT), NAME an integer constant of codeps_jax.models.conv."""
+    """"NAME=INT" -> (NAME, INT), NAME an integer constant of codeps_jax.runtime.conv."""
     name, sep, value = text.partition("=")
     if not sep or not isinstance(getattr(conv, name, None), int):
         ints = sorted(n for n, v in vars(conv).items() if n.lstrip("_").isupper() and isinstance(v, int))
@@ -52,7 +52,7 @@ def trained_parts(net: CoDEPSNet, variables: dict, target_hw, source_hw, seed: i
     are adapt_step.part_losses)."""
     p, s = variables["params"], variables["batch_stats"]
     rng = np.random.default_rng(seed)
-    frames = lambda n, hw: steps.to_float(jnp.asarray(rng.integers(0, 256, (n, 3, *hw, 3), np.uint8)))
+    frames = lambda n, hw: image_ops.to_float(jnp.asarray(rng.integers(0, 256, (n, 3, *hw, 3), np.uint8)))
     target, source = frames(3, target_hw), frames(2, source_hw)  # online + 2 replay; 2 replay
     enc = jax.jit(lambda p, s, x: net.encode(p, s, x, train=False)[0])
     feats_t = enc(p["encoder"], s["encoder"], target[:, 1])
@@ -70,7 +70,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--target-size", type=parse_hw, default=(192, 704))
     parser.add_argument("--source-size", type=parse_hw, default=(256, 512))
     parser.add_argument("--set", type=parse_setting, action="append", required=True,
-                        dest="settings", help="NAME=INT of codeps_jax.models.conv for the variant")
+                        dest="settings", help="NAME=INT of codeps_jax.runtime.conv for the variant")
     parser.add_argument("--rounds", type=int, default=7)
     parser.add_argument("--json", default=None)
     args = parser.parse_args(argv)

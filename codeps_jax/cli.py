@@ -13,8 +13,8 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from codeps_jax import host_memory
 from codeps_jax.errors import UserError
+from codeps_jax.runtime import host_memory
 
 log = logging.getLogger("codeps_jax")
 
@@ -240,8 +240,8 @@ def _load_config(args):
 
 
 def _load_checkpoint(path: str, config=None):
-    from codeps_jax.checkpoint import load_model
     from codeps_jax.errors import CheckpointError
+    from codeps_jax.files.checkpoint import load_model
 
     net, variables = load_model(Path(path))
     if config is not None:
@@ -272,19 +272,19 @@ def cmd_pretrain(args) -> int:
         raise UserError("--coordinator / --num-processes / --process-id (config section "
                         "'distributed') need --distributed (distributed.enabled: true)")
     if d.enabled:  # before anything touches a device
-        from codeps_jax import distributed
+        from codeps_jax.runtime import distributed
 
         distributed.initialize(d)
         if not distributed.is_main_process():
             logging.getLogger("codeps_jax").setLevel(logging.WARNING)
-    from codeps_jax.pretrain import build_net, initial_variables, pretrain
+    from codeps_jax.jobs.pretrain import build_net, initial_variables, pretrain
 
     if args.resume and (args.init or args.init_encoder or args.init_pose_encoder):
         raise UserError("--resume continues the weights of OUT/checkpoints; it takes no --init, "
                         "--init-encoder or --init-pose-encoder")
     variables = None if args.init is None else _load_checkpoint(args.init, config)[1]
     if args.init_encoder or args.init_pose_encoder:
-        from codeps_jax.convert import with_torchvision_encoders
+        from codeps_jax.files.convert import with_torchvision_encoders
 
         variables = with_torchvision_encoders(
             variables if variables is not None else initial_variables(config), build_net(config),
@@ -299,7 +299,8 @@ def cmd_pretrain(args) -> int:
 
 
 def cmd_adapt(args) -> int:
-    from codeps_jax import online, report
+    from codeps_jax.online import run as online
+    from codeps_jax.report import tables
 
     if args.fps is not None and not args.asynchronous:
         raise UserError("--fps goes with --asynchronous")
@@ -323,13 +324,15 @@ def cmd_adapt(args) -> int:
     net, variables = _load_checkpoint(args.checkpoint, config)
     metrics = online.adapt(config, net, variables, out, resume=args.resume,
                            max_frames=args.max_frames, stream=args.stream, method=args.method)
-    print(report.format_table({metrics["method"]: metrics}))
+    print(tables.format_table({metrics["method"]: metrics}))
     print(f"results in {out}")
     return 0
 
 
 def cmd_evaluate(args) -> int:
-    from codeps_jax import evaluation, feed, report
+    from codeps_jax.data import feed
+    from codeps_jax.evaluation import protocols as evaluation
+    from codeps_jax.report import tables
 
     config = _load_config(args)
     out = _writable(args.out)
@@ -351,14 +354,14 @@ def cmd_evaluate(args) -> int:
     metrics = {"method": "evaluate", "checkpoint": str(args.checkpoint), "frames": len(target),
                "skipped_frames": len(skipped), "protocol_1": None, "protocol_2": p2,
                "protocol_3": p3}
-    report.write_metrics(out / "metrics.json", metrics)
-    report.write_table(out / "table.md", {"evaluate": metrics})
-    print(report.format_table({"evaluate": metrics}))
+    tables.write_metrics(out / "metrics.json", metrics)
+    tables.write_table(out / "table.md", {"evaluate": metrics})
+    print(tables.format_table({"evaluate": metrics}))
     return 0
 
 
 def cmd_predict(args) -> int:
-    from codeps_jax.predict import predict_files
+    from codeps_jax.jobs.predict import predict_files
 
     out = _writable(args.out)
     if args.next_image and not args.image:
@@ -371,7 +374,7 @@ def cmd_predict(args) -> int:
 
 
 def cmd_convert(args) -> int:
-    from codeps_jax.convert import convert_checkpoint
+    from codeps_jax.files.convert import convert_checkpoint
 
     if not Path(args.src).is_file():
         raise UserError(f"checkpoint file {args.src!r} does not exist")
@@ -394,7 +397,7 @@ def cmd_render(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from codeps_jax.demo import run_demo
+    from codeps_jax.jobs.demo import run_demo
 
     cache = Path(args.cache) if args.cache else default_cache()
     run_demo(out=_writable(args.out), cache=_writable(str(cache)), full=args.full,
@@ -403,8 +406,8 @@ def cmd_demo(args) -> int:
 
 
 def cmd_study(args) -> int:
-    from codeps_jax import study
-    from codeps_jax.demo import packaged_config, run_study_job
+    from codeps_jax.jobs import study
+    from codeps_jax.jobs.demo import packaged_config, run_study_job
 
     arms = [study.parse_arm(a) for a in (args.arms or ["codeps"])]
     try:

@@ -28,9 +28,9 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from codeps_jax import study
 from codeps_jax.cli import default_cache, enable_compilation_cache
-from codeps_jax.demo import packaged_config, run_study_job
+from codeps_jax.jobs import study
+from codeps_jax.jobs.demo import packaged_config, run_study_job
 
 STREAMS = {
     "demo": (),  # the demo's target: the source's streets in the target's light

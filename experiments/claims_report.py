@@ -23,7 +23,7 @@ import json
 import sys
 from pathlib import Path
 
-from codeps_jax import study
+from codeps_jax.jobs import study
 
 # (claim, study folder, arm, baseline, metric "protocol_N.key", expectation)
 CLAIMS: list[tuple[str, str, str, str, str, str]] = []

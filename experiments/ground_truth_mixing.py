@@ -23,13 +23,14 @@ from typing import Sequence
 
 import numpy as np
 
-from codeps_jax import batches, online, report
-from codeps_jax.buffers import TargetBuffer
-from codeps_jax.checkpoint import load_model
 from codeps_jax.cli import default_cache, enable_compilation_cache
 from codeps_jax.config import Config, load_config
 from codeps_jax.data.sample import Sample, resize_sample
 from codeps_jax.errors import UserError
+from codeps_jax.files.checkpoint import load_model
+from codeps_jax.online import batches, run as online
+from codeps_jax.online.buffers import TargetBuffer
+from codeps_jax.report import tables
 
 METHOD = "ground_truth_mixing"
 
@@ -56,7 +57,7 @@ class _Drawn:
 
 
 class GroundTruthMixing:
-    """The `batching` of `online.adapt` for this diagnostic (codeps_jax.batches's functions,
+    """The `batching` of `online.adapt` for this diagnostic (codeps_jax.online.batches's functions,
     plus the labels)."""
 
     @staticmethod
@@ -138,7 +139,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UserError as e:
         print(f"ground_truth_mixing: error: {e}", file=sys.stderr)
         return 2
-    print(report.format_table({metrics["method"]: metrics}))
+    print(tables.format_table({metrics["method"]: metrics}))
     return 0
 
 

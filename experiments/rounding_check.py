@@ -18,7 +18,7 @@ import json
 import sys
 from pathlib import Path
 
-from codeps_jax import study
+from codeps_jax.jobs import study
 
 
 def rows(a: dict, b: dict, arms: list[str] | None = None) -> list[dict]:

@@ -40,9 +40,9 @@ def untrained_checkpoint(tmp_path_factory) -> Path:
     """configs/synthetic_tiny.yaml's network (ResNet-18 encoders) initialised as `pretrain` starts
     and saved as a model checkpoint, untrained: loadable by the CLI with that config, at the cost
     of an init and a save instead of a pretraining run."""
-    from codeps_jax.checkpoint import architecture_of, save_model
     from codeps_jax.config import load_config
-    from codeps_jax.pretrain import build_net, initial_variables
+    from codeps_jax.files.checkpoint import architecture_of, save_model
+    from codeps_jax.jobs.pretrain import build_net, initial_variables
 
     config = load_config(TINY)
     return save_model(tmp_path_factory.mktemp("untrained") / "model", initial_variables(config),
@@ -66,11 +66,11 @@ def adapt_step_tiny() -> SimpleNamespace:
     """
     import jax.numpy as jnp
 
-    from codeps_jax import steps
     from codeps_jax.config import AdaptConfig, EmaConfig, EvalConfig, LossesConfig
+    from codeps_jax.method import adaptation
+    from codeps_jax.method.state import create_train_state, make_optimizer
     from codeps_jax.models.codeps import CoDEPSNet
     from codeps_jax.models.resnet import TEST_DEPTH
-    from codeps_jax.state import create_train_state, make_optimizer
 
     net = CoDEPSNet(encoder_depth=TEST_DEPTH, pose_encoder_depth=TEST_DEPTH)
     variables = net.init(jax.random.PRNGKey(0), (32, 64))
@@ -81,7 +81,7 @@ def adapt_step_tiny() -> SimpleNamespace:
 
     def counted(state, batch):
         traces.append(1)  # runs once per trace, never when the compiled step is reused
-        return steps.adapt_step(state, batch, net=net, tx=tx, **static)
+        return adaptation.adapt_step(state, batch, net=net, tx=tx, **static)
 
     def fresh():
         return create_train_state(jax.tree.map(jnp.copy, variables), tx=tx,

@@ -3,8 +3,8 @@ random labelled source buffers and the fixed-shape batches of the adaptation ste
 
 import numpy as np
 
-from codeps_jax.batches import source_spec
-from codeps_jax.buffers import SourceBuffer
+from codeps_jax.online.batches import source_spec
+from codeps_jax.online.buffers import SourceBuffer
 
 # The shared step's sizes (conftest's adapt_step_tiny): target and source frames.
 HT, WT, HS, WS = 32, 96, 32, 64

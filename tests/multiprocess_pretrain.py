@@ -24,7 +24,8 @@ import orbax.checkpoint as ocp
 jax.config.update("jax_platforms", "cpu")
 jax.config.update("jax_cpu_collectives_implementation", "gloo")
 
-from codeps_jax import distributed, pretrain  # noqa: E402
+from codeps_jax.runtime import distributed  # noqa: E402
+from codeps_jax.jobs import pretrain
 from codeps_jax.config import DistributedConfig, from_dict  # noqa: E402
 from codeps_jax.models.resnet import TEST_DEPTH  # noqa: E402
 

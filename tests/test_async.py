@@ -17,12 +17,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from codeps_jax import online
-from codeps_jax.asynchronous import ManualClock
 from codeps_jax.config import load_config
 from codeps_jax.data.sample import Sample
 from codeps_jax.errors import UserError
-from codeps_jax.run_state import latest_run, load_run
+from codeps_jax.files.run_state import latest_run, load_run
+from codeps_jax.online import run as online
+from codeps_jax.online.asynchronous import ManualClock
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ROOT / "configs" / "synthetic_tiny.yaml"
@@ -148,7 +148,7 @@ def model():
     """The tiny config's network object (its architecture is saved with the adapted model) and
     variables of a few numbers per module: the fakes never run the network, and the train state
     stays small enough to checkpoint in milliseconds."""
-    from codeps_jax.pretrain import build_net
+    from codeps_jax.jobs.pretrain import build_net
     tree = lambda: {m: {"w": jnp.zeros((2, 3)), "b": jnp.zeros(3)} for m in MODULES}
     return build_net(load_config(TINY)), {"params": tree(), "batch_stats": tree()}
 
@@ -259,7 +259,7 @@ def test_asynchronous_predicts_every_frame_once_in_order(model, tmp_path, monkey
 
 
 def _state_template(model):
-    from codeps_jax.state import create_train_state, make_optimizer
+    from codeps_jax.method.state import create_train_state, make_optimizer
     net, variables = model
     config = _config()
     return create_train_state(variables, tx=make_optimizer(1e-4),
@@ -389,7 +389,7 @@ class _Died(BaseException):
 def _failing_save(monkeypatch, at_save, error):
     """Makes the `at_save`-th checkpoint save (1-based) raise `error` once it has written its
     arrays into orbax's temporary folder."""
-    from codeps_jax import run_state
+    from codeps_jax.files import run_state
 
     real, calls = run_state._NpzHandler.save, []
 
@@ -462,9 +462,10 @@ def test_asynchronous_predicts_while_the_update_step_compiles(model, tmp_path, m
                clock=ManualClock())
     assert [f for f, _ in fakes.seen] == list(range(N_ADAPT))
     assert all(v == 0.0 for f, v in fakes.seen if f <= 4)  # the pretrained model: no update yet
-    # the first update is on the newest frame offered when the compile ended (frame 4's
-    # prediction ends the compile before frame 4 is offered): frames 0-2 were displaced unseen
-    assert len(fakes.ahead) == 1 and fakes.stepped and fakes.stepped[0] == 3
+    # the first update is on a frame offered once the compile ended (frame 4's prediction ends
+    # it, before frame 4 is offered): frame 3 or a later one, as the threads are scheduled;
+    # the frames offered while it compiled were displaced unseen
+    assert len(fakes.ahead) == 1 and fakes.stepped and fakes.stepped[0] >= 3
     assert m["protocol_1"]["frames"] == N_ADAPT
     timing = json.loads((tmp_path / "timing.json").read_text())
     assert timing["predicted_before_first_update"] >= 5

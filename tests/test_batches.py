@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
-from codeps_jax.batches import (abstract_batch, assemble_batch, batch_spec, make_target_buffer,
+from codeps_jax.online.batches import (abstract_batch, assemble_batch, batch_spec, make_target_buffer,
                                 target_spec)
-from codeps_jax.buffers import item_nbytes
 from codeps_jax.config import from_dict
 from codeps_jax.data.sample import Sample
 from codeps_jax.errors import UserError
+from codeps_jax.online.buffers import item_nbytes
 from helpers import random_source
 
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from codeps_jax import host_memory
+from codeps_jax.runtime import host_memory
 
 pytestmark = pytest.mark.slow
 
@@ -190,7 +190,7 @@ def test_pretrain_measures_one_and_two_devices(bench):
 
 def test_photometric_floor_ranks_the_truth_first_and_scores_a_checkpoint(tmp_path):
     import jax
-    from codeps_jax.checkpoint import architecture_of, save_model
+    from codeps_jax.files.checkpoint import architecture_of, save_model
     from codeps_jax.models.codeps import CoDEPSNet
 
     net = CoDEPSNet(encoder_depth=18, pose_encoder_depth=18)

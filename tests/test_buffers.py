@@ -1,4 +1,4 @@
-"""Tests of codeps_jax.buffers: rare class sampling, the source cycle sampler, the diversity target buffer."""
+"""Tests of codeps_jax.online.buffers: rare class sampling, the source cycle sampler, the diversity target buffer."""
 
 import copy
 import itertools
@@ -10,9 +10,9 @@ import pytest
 from hypothesis import given, settings, strategies as st
 from scipy.stats import chi2_contingency, chisquare
 
-from codeps_jax import buffers
-from codeps_jax.buffers import SourceBuffer, TargetBuffer
 from codeps_jax.errors import CheckpointError
+from codeps_jax.online import buffers
+from codeps_jax.online.buffers import SourceBuffer, TargetBuffer
 
 H, W = 4, 6
 SPEC = {

@@ -161,7 +161,7 @@ def test_pretrain_adapt_evaluate_predict(pretrained):
 def test_pretrain_init_starts_from_the_checkpoint(tmp_path, pretrained):
     """One step from `--init` moves every parameter by at most the learning rate (Adam's first
     update is lr * g / (|g| + eps)), and some by a good part of it; a random start would be far."""
-    from codeps_jax.checkpoint import load_model
+    from codeps_jax.files.checkpoint import load_model
     from flax.traverse_util import flatten_dict
 
     root, cache = pretrained
@@ -229,8 +229,8 @@ def test_pretrain_init_hands_the_checkpoint_to_pretraining(tmp_path, capsys, mon
     parameter by at most the learning rate: the slow test above)."""
     import jax
 
-    from codeps_jax import pretrain
-    from codeps_jax.checkpoint import load_model
+    from codeps_jax.files.checkpoint import load_model
+    from codeps_jax.jobs import pretrain
 
     calls = []
     monkeypatch.setattr(pretrain, "pretrain",

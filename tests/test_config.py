@@ -5,7 +5,7 @@ from pathlib import Path
 import pytest
 
 from codeps_jax.config import Config, ConfigError, dump_config, from_dict, load_config
-from codeps_jax.demo import packaged_config
+from codeps_jax.jobs.demo import packaged_config
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIGS = sorted(ROOT.joinpath("configs").rglob("*.yaml"))

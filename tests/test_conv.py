@@ -10,7 +10,7 @@ from hypothesis import given, settings, strategies as st
 from jax import lax
 
 from codeps_jax.models.codeps import CoDEPSNet
-from codeps_jax.models.conv import (Conv, conv_general_dilated, conv_implementation,
+from codeps_jax.runtime.conv import (Conv, conv_general_dilated, conv_implementation,
                                     current_implementation)
 from codeps_jax.models.resnet import TEST_DEPTH
 

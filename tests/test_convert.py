@@ -1,4 +1,4 @@
-"""Tests of codeps_jax.convert: release weights -> JAX, compared against a PyTorch forward."""
+"""Tests of codeps_jax.files.convert: release weights -> JAX, compared against a PyTorch forward."""
 
 from __future__ import annotations
 
@@ -16,8 +16,8 @@ torch = pytest.importorskip("torch", reason="conversion tests need the optional 
 sys.path.insert(0, str(Path(__file__).parent))
 from torch_release_model import ReleaseModel  # noqa: E402
 
-from codeps_jax import convert  # noqa: E402
-from codeps_jax.checkpoint import load_model, net_from_architecture  # noqa: E402
+from codeps_jax.files import convert  # noqa: E402
+from codeps_jax.files.checkpoint import load_model, net_from_architecture  # noqa: E402
 from codeps_jax.errors import CheckpointError, UserError  # noqa: E402
 
 # float32 parity: max |ours - torch| <= TOL * max(1, max |torch|). The scale factor matters only

@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from codeps_jax import distributed
 from codeps_jax.errors import UserError
+from codeps_jax.runtime import distributed
 
 ROOT = Path(__file__).resolve().parents[1]
 CHILD = Path(__file__).with_name("multiprocess_pretrain.py")

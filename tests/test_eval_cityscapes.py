@@ -1,4 +1,4 @@
-"""PQ / SQ / RQ and semantic IoU of codeps_jax.metrics against cityscapesScripts' own evaluators.
+"""PQ / SQ / RQ and semantic IoU of codeps_jax.evaluation.metrics against cityscapesScripts' own evaluators.
 
 Small random maps are written as the PNG + JSON files the official scripts read (panoptic: COCO
 format with crowd segments; semantics: Cityscapes label-id images), and the scripts' inner
@@ -15,8 +15,8 @@ from PIL import Image
 
 from codeps_jax.classes import NUM_CLASSES, THING_IDS
 from codeps_jax.data.labels import to_cityscapes_ids
-from codeps_jax.metrics import PanopticAccumulator, SemanticAccumulator
-from codeps_jax.panoptic import panoptic_labels
+from codeps_jax.evaluation.metrics import PanopticAccumulator, SemanticAccumulator
+from codeps_jax.method.panoptic import panoptic_labels
 
 # Our class c is Cityscapes category / label id CITYSCAPES_ID[c].
 CITYSCAPES_ID = to_cityscapes_ids(np.arange(NUM_CLASSES, dtype=np.uint8)).astype(np.int64)

@@ -5,11 +5,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from codeps_jax import classes, panoptic
+from codeps_jax import classes
 from codeps_jax.config import from_dict
 from codeps_jax.data.sample import Sample
 from codeps_jax.errors import UserError
-from codeps_jax.evaluation import (ProtocolMetrics, evaluate, exclude_ids, gt_panoptic,
+from codeps_jax.method import panoptic
+from codeps_jax.evaluation.protocols import (ProtocolMetrics, evaluate, exclude_ids, gt_panoptic,
                                    panoptic_ground_truth)
 
 

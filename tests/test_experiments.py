@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from codeps_jax.batches import assemble_batch, make_target_buffer
 from codeps_jax.config import ConfigError, from_dict, load_config
 from codeps_jax.data.sample import Sample
 from codeps_jax.errors import UserError
+from codeps_jax.online.batches import assemble_batch, make_target_buffer
 from helpers import HT, WT, make_batch, random_source
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -118,17 +118,17 @@ def test_the_step_pastes_the_given_labels_in_place_of_the_pseudo_labels(adapt_st
     import jax
     import jax.numpy as jnp
 
-    from codeps_jax import steps
+    from codeps_jax.method import adaptation
 
     s = adapt_step_tiny
     net, fresh = s.net, s.fresh
-    step = jax.jit(functools.partial(steps.adapt_step, net=net, tx=s.tx, **s.static))
+    step = jax.jit(functools.partial(adaptation.adapt_step, net=net, tx=s.tx, **s.static))
 
     batch = make_batch(np.random.default_rng(11), valid=(0.0, 0.0))
     state = fresh()
     feats, _ = net.encode(state.params["encoder"], state.batch_stats["encoder"],
                           jnp.asarray(batch["online"][1:2], jnp.float32) / 255, train=False)
-    own = np.asarray(steps.pseudo_labels(net.semantics(state.ema_params["semantic_head"], feats)))
+    own = np.asarray(adaptation.pseudo_labels(net.semantics(state.ema_params["semantic_head"], feats)))
     _, ref = s.step(fresh(), batch)  # the shared compiled step: the same batch shapes
     new_state, got = step(fresh(), {**batch, "mix_target_labels": np.concatenate([own, own])
                                     .astype(np.uint8)})

@@ -5,9 +5,9 @@ import dataclasses
 import numpy as np
 import pytest
 
+from codeps_jax.data.feed import checked_sample
 from codeps_jax.data.sample import Sample
 from codeps_jax.errors import BadFrameError
-from codeps_jax.feed import checked_sample
 
 
 def _sample(rng, hw=(32, 96), k=(40.0, 40.0, 48.0, 16.0)):

@@ -1,4 +1,4 @@
-"""Tests of codeps_jax.geometry: intrinsics, projection, the sampler (against torch) and view synthesis."""
+"""Tests of codeps_jax.method.geometry: intrinsics, projection, the sampler (against torch) and view synthesis."""
 
 import jax
 import jax.numpy as jnp
@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from codeps_jax import geometry
-from codeps_jax.geometry import Intrinsics
+from codeps_jax.method import geometry
+from codeps_jax.method.geometry import Intrinsics
 
 SETTINGS = settings(max_examples=25, deadline=None)
 

@@ -14,8 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from codeps_jax import host_memory
-from codeps_jax.host_memory import SWITCH, TUNABLE, wants_reexec, with_huge_pages
+from codeps_jax.runtime import host_memory
+from codeps_jax.runtime.host_memory import SWITCH, TUNABLE, wants_reexec, with_huge_pages
 
 needs_huge_pages = pytest.mark.skipif(not host_memory.huge_pages_available(),
                                       reason="needs Linux, glibc >= 2.35 and transparent huge pages")
@@ -59,7 +59,7 @@ def test_huge_pages_unavailable_when_the_kernel_says_never(tmp_path):
     assert not host_memory.huge_pages_available(tmp_path / "missing")
 
 
-PROBE = ("import os, sys; from codeps_jax import host_memory; host_memory.reexec_with_huge_pages(); "
+PROBE = ("import os, sys; from codeps_jax.runtime import host_memory; host_memory.reexec_with_huge_pages(); "
          "print(os.environ.get('GLIBC_TUNABLES', '')); print(sys.argv[1:])")
 
 

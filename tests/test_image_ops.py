@@ -1,4 +1,4 @@
-"""Tests of codeps_jax.image_ops against skimage, torchvision's own colour ops, torch and brute force."""
+"""Tests of codeps_jax.method.image_ops against skimage, torchvision's own colour ops, torch and brute force."""
 
 import jax
 import numpy as np
@@ -6,8 +6,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from codeps_jax import image_ops
-from codeps_jax.geometry import Intrinsics
+from codeps_jax.method import image_ops
+from codeps_jax.method.geometry import Intrinsics
 
 SETTINGS = settings(max_examples=25, deadline=None)
 

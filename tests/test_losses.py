@@ -1,4 +1,4 @@
-"""Tests of codeps_jax.losses against Monodepth2 / Panoptic-DeepLab formulations written in torch and numpy."""
+"""Tests of codeps_jax.method.losses against Monodepth2 / Panoptic-DeepLab formulations written in torch and numpy."""
 
 import functools
 
@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from codeps_jax import losses
-from codeps_jax.geometry import Intrinsics
+from codeps_jax.method import losses
+from codeps_jax.method.geometry import Intrinsics
 
 SETTINGS = settings(max_examples=25, deadline=None)
 B, H, W = 2, 16, 32
@@ -287,7 +287,7 @@ def test_photometric_loss_rejects_bad_shapes():
 
 @pytest.mark.parametrize("downscale", ["bilinear", "area"])
 def test_photometric_and_smoothness_passes_the_downscale_setting(downscale):
-    from codeps_jax import steps  # the training step's wrapper around photometric_loss
+    from codeps_jax.method import losses  # the training step's wrapper around photometric_loss
     from codeps_jax.config import PhotometricConfig
 
     rng = np.random.default_rng(8)
@@ -297,7 +297,7 @@ def test_photometric_and_smoothness_passes_the_downscale_setting(downscale):
     T = _random_poses(rng)
     key = jax.random.PRNGKey(4)
     photometric = PhotometricConfig(num_scales=3, downscale=downscale)
-    pe, _ = jax.jit(steps.photometric_and_smoothness, static_argnums=6)(frames, depth, 1.0 / depth, k, T, key,
+    pe, _ = jax.jit(losses.photometric_and_smoothness, static_argnums=6)(frames, depth, 1.0 / depth, k, T, key,
                                                                          photometric)
     direct = _photometric(frames[:, 1], frames[:, [0, 2]], depth, _camera(), T, key, num_scales=3,
                           downscale=downscale)

@@ -1,4 +1,4 @@
-"""Tests for codeps_jax.metrics: depth errors, confusion matrix / IoU and panoptic quality."""
+"""Tests for codeps_jax.evaluation.metrics: depth errors, confusion matrix / IoU and panoptic quality."""
 
 import itertools
 import json
@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from codeps_jax import metrics
+from codeps_jax.evaluation import metrics
 
 THINGS = (2, 3)
 NUM_CLASSES = 5

@@ -1,4 +1,4 @@
-"""Tests of codeps_jax.models (ResNet, heads, CoDEPSNet) and codeps_jax.checkpoint (no torch)."""
+"""Tests of codeps_jax.models (ResNet, heads, CoDEPSNet) and codeps_jax.files.checkpoint (no torch)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from codeps_jax.checkpoint import (architecture_of, check_variables, load_model,
+from codeps_jax.files.checkpoint import (architecture_of, check_variables, load_model,
                                    net_from_architecture, save_model)
 from codeps_jax.errors import CheckpointError
 from codeps_jax.models.codeps import (MODULES, CoDEPSNet, axis_angle_to_matrix, pooled_features,

@@ -1,4 +1,4 @@
-"""Tests for codeps_jax.panoptic: instance targets and the jitted panoptic post-processing."""
+"""Tests for codeps_jax.method.panoptic: instance targets and the jitted panoptic post-processing."""
 
 import itertools
 import math
@@ -10,8 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from codeps_jax import panoptic
-from codeps_jax.metrics import PanopticAccumulator
+from codeps_jax.evaluation.metrics import PanopticAccumulator
+from codeps_jax.method import panoptic
 
 THINGS = (2, 3)
 NUM_CLASSES = 5

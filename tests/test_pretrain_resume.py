@@ -8,11 +8,11 @@ import jax
 import numpy as np
 import pytest
 
-from codeps_jax import pretrain
 from codeps_jax.config import from_dict
 from codeps_jax.errors import CheckpointError
+from codeps_jax.files.run_state import list_checkpoints
+from codeps_jax.jobs import pretrain
 from codeps_jax.models.resnet import TEST_DEPTH
-from codeps_jax.run_state import list_checkpoints
 
 # two warm-start steps then two of the paper's pretraining, each phase its own fresh optimizer
 TINY = {"seed": 8, "source": {"kind": "synthetic", "domain": "source", "num_frames": 5,
@@ -91,7 +91,7 @@ def _stand_in_step(net, tx, pretrain_config, loss, devices=None, *, warm_start=F
 
 
 def test_resume_refuses_another_run(run, tmp_path, monkeypatch):
-    monkeypatch.setattr(pretrain.steps, "make_pretrain_step", _stand_in_step)
+    monkeypatch.setattr(pretrain.pretraining, "make_pretrain_step", _stand_in_step)
     with pytest.raises(CheckpointError, match="no pretraining checkpoint"):
         run(tmp_path, tiny_config(steps=2), resume=True)
     run(tmp_path, tiny_config(steps=2))

@@ -1,4 +1,4 @@
-"""codeps_jax.program_cache: a stored program runs what the traced step runs, without tracing it;
+"""codeps_jax.runtime.program_cache: a stored program runs what the traced step runs, without tracing it;
 what the key holds; damaged or unexportable programs fall back to tracing."""
 
 import dataclasses
@@ -10,8 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from codeps_jax import host_memory, program_cache
-from codeps_jax.models.conv import conv_implementation
+from codeps_jax.runtime import host_memory, program_cache
+from codeps_jax.runtime.conv import conv_implementation
 
 
 @dataclasses.dataclass(eq=False)

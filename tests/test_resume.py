@@ -21,8 +21,8 @@ import optax
 import pytest
 
 from codeps_jax.errors import CheckpointError
-from codeps_jax.run_state import latest_run, list_checkpoints, load_run, save_run
-from codeps_jax.state import create_train_state
+from codeps_jax.files.run_state import latest_run, list_checkpoints, load_run, save_run
+from codeps_jax.method.state import create_train_state
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = str(ROOT / "configs" / "synthetic_tiny.yaml")

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from codeps_jax.buffers import TargetBuffer
 from codeps_jax.cli import build_parser
 from codeps_jax.config import ScheduleConfig, load_config
 from codeps_jax.errors import ConfigError
-from codeps_jax.schedule import UpdateSchedule, novelty
+from codeps_jax.online.buffers import TargetBuffer
+from codeps_jax.online.schedule import UpdateSchedule, novelty
 
 
 def _decisions(schedule, signals):

@@ -18,12 +18,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from codeps_jax import losses, steps
+from codeps_jax.method import adaptation, image_ops, losses, pretraining
 from codeps_jax.config import (AdaptConfig, ColorJitterConfig, EmaConfig, EvalConfig, LossesConfig,
                                MixingConfig, PhotometricConfig, PretrainConfig, PretrainWeights)
+from codeps_jax.method.state import create_train_state, ema_update, make_optimizer, update_if
 from codeps_jax.models.codeps import CoDEPSNet
 from codeps_jax.models.resnet import TEST_DEPTH
-from codeps_jax.state import create_train_state, ema_update, make_optimizer, update_if
 from helpers import HS, HT, K_S, WS, WT, make_batch, panning_frames
 
 ALPHA = 0.9
@@ -160,12 +160,12 @@ def test_update_if_is_the_update_or_the_kept_tree(accepted):
 def test_pseudo_labels_void_exactly_the_unconfident_pixels():
     rng = np.random.default_rng(0)
     logits = jnp.asarray(rng.normal(scale=3.0, size=(2, 5, 7, 14)), jnp.float32)
-    plain = np.asarray(steps.pseudo_labels(logits))
+    plain = np.asarray(adaptation.pseudo_labels(logits))
     np.testing.assert_array_equal(plain, np.argmax(np.asarray(logits), axis=-1))
     p = np.exp(np.asarray(logits, np.float64))
     confidence = (p / p.sum(-1, keepdims=True)).max(-1)
     threshold = float(np.median(confidence))
-    out = np.asarray(jax.jit(steps.pseudo_labels, static_argnums=1)(logits, threshold))
+    out = np.asarray(jax.jit(adaptation.pseudo_labels, static_argnums=1)(logits, threshold))
     np.testing.assert_array_equal(out == 255, confidence < threshold)
     np.testing.assert_array_equal(out[confidence >= threshold], plain[confidence >= threshold])
     assert 0 < np.mean(out == 255) < 1
@@ -189,7 +189,7 @@ def test_mixed_images_paste_target_cells_onto_the_styled_source(histogram_matchi
     k_s = np.tile([20.0, 20.0, 15.5, 7.5], (m, 1)).astype(np.float32)
     k_t = np.tile([20.0, 20.0, 23.5, 7.5], (m, 1)).astype(np.float32)
     mixing = MixingConfig(histogram_matching=histogram_matching)
-    images, labels = jax.jit(functools.partial(steps.mixed_images, mixing=mixing,
+    images, labels = jax.jit(functools.partial(adaptation.mixed_images, mixing=mixing,
                                                jitter=NO_JITTER))(
         jax.random.PRNGKey(2), source_t=source, source_sem=source_sem, source_k=k_s,
         mix_targets=jnp.asarray(target, jnp.float32) / 255, mix_target_labels=pseudo, target_k=k_t,
@@ -221,7 +221,7 @@ def test_mixed_images_with_the_releases_cells_and_padding():
     k_t = np.tile([20.0, 20.0, 11.5, 7.5], (m, 1)).astype(np.float32)
     for exact, ignore in ((True, True), (False, False)):
         mixing = MixingConfig(exact_cells=exact, ignore_out_of_view=ignore)
-        _, labels = jax.jit(functools.partial(steps.mixed_images, mixing=mixing,
+        _, labels = jax.jit(functools.partial(adaptation.mixed_images, mixing=mixing,
                                               jitter=ColorJitterConfig()))(
             jax.random.PRNGKey(3), source_t=source, source_sem=source_sem, source_k=k,
             mix_targets=jnp.asarray(target, jnp.float32) / 255, mix_target_labels=pseudo,
@@ -244,9 +244,9 @@ def _network_inputs(state, batch, jitter=ADAPT.color_jitter):
     and source replay colour-jittered; the source first matched frame by frame to online frame t)."""
     _, k_jit_t, k_jit_s, _, _ = jax.random.split(jax.random.fold_in(state.key, state.step), 5)
     refs = np.broadcast_to(batch["online"][1], (len(batch["source"]),) + batch["online"].shape[1:])
-    source = _float(jax.jit(steps.match_triplets)(batch["source"], refs))
-    return (_float(batch["online"])[None], steps.jitter_triplets(k_jit_t, _float(batch["target"]), jitter),
-            steps.jitter_triplets(k_jit_s, source, jitter))
+    source = _float(jax.jit(image_ops.match_triplets)(batch["source"], refs))
+    return (_float(batch["online"])[None], image_ops.jitter_triplets(k_jit_t, _float(batch["target"]), jitter),
+            image_ops.jitter_triplets(k_jit_s, source, jitter))
 
 
 def _pose_bn1_moments(kernel, triplets):
@@ -372,7 +372,7 @@ def _fixed_state(tx, trainable, batch_stat=False):
 def _reference_terms(net, params, groups, ks, keys, photometric=PhotometricConfig()):
     """Per-sample (photometric, smoothness) of each group of triplets, concatenated, from the
     fixed net's depth and motion: the loss functions called on their own."""
-    terms = jax.jit(steps.photometric_and_smoothness, static_argnums=6)  # eager: ~10x slower
+    terms = jax.jit(losses.photometric_and_smoothness, static_argnums=6)  # eager: ~10x slower
     pes, sms = [], []
     for frames, k, key in zip(groups, ks, keys):
         disp, depth = net.depth(params["depth_head"], (frames[:, 1],))
@@ -392,19 +392,19 @@ def test_adaptation_losses_and_mixes_see_the_images_the_release_uses(monkeypatch
     frames; each mix styles its source image like the *un-jittered* target frame t and pastes the
     jittered one (mix 1 targets target-replay slot 0)."""
     recorded = []
-    mixed_images = steps.mixed_images
+    mixed_images = adaptation.mixed_images
 
     def recording(key, **kw):
         jax.debug.callback(lambda r, t: recorded.append((np.asarray(r), np.asarray(t))),
                            kw["mix_references"], kw["mix_targets"])
         return mixed_images(key, **kw)
 
-    monkeypatch.setattr(steps, "mixed_images", recording)
+    monkeypatch.setattr(adaptation, "mixed_images", recording)
     net, tx = _FixedNet(), make_optimizer(1e-3)
     state = _fixed_state(tx, ADAPT.trainable.modules())
     batch = make_batch(np.random.default_rng(9), valid=(1.0, 0.0))
     online, replay, source = _network_inputs(state, batch)
-    step = jax.jit(functools.partial(steps.adapt_step, net=net, tx=tx, **STATIC))
+    step = jax.jit(functools.partial(adaptation.adapt_step, net=net, tx=tx, **STATIC))
     _, out = step(state, batch)
     jax.effects_barrier()
 
@@ -414,7 +414,7 @@ def test_adaptation_losses_and_mixes_see_the_images_the_release_uses(monkeypatch
     weights = np.array([1.0, 1.0, 0.0, 1.0, 1.0])  # online (not gated), target slots, source
     jittered = _reference_terms(net, state.params, (jnp.concatenate([online, replay]), source),
                                 ks, keys)
-    matched = _float(steps.match_triplets(batch["source"], np.broadcast_to(batch["online"][1],
+    matched = _float(image_ops.match_triplets(batch["source"], np.broadcast_to(batch["online"][1],
                                                                            (2, HT, WT, 3))))
     plain = _reference_terms(net, state.params, (_float(np.concatenate([batch["online"][None],
                                                                         batch["target"]])),
@@ -443,7 +443,7 @@ def test_pretraining_rejects_a_non_finite_update_and_keeps_the_state():
              "semantic": np.zeros((b, HS, WS), np.uint8), "semantic_weights": np.ones_like(zeros),
              "center": zeros[..., None], "center_weights": zeros,
              "offset": np.zeros((b, HS, WS, 2), np.float32), "offset_weights": zeros}
-    step = jax.jit(functools.partial(steps.pretrain_step, net=net, tx=tx,
+    step = jax.jit(functools.partial(pretraining.pretrain_step, net=net, tx=tx,
                                      pretrain=PretrainConfig(flip=False), loss=LossesConfig()))
     state = _fixed_state(tx, _BatchStatNet.STATS, batch_stat=True)
     state, _ = step(state, batch)
@@ -478,11 +478,11 @@ def test_pretraining_losses_compare_the_jittered_frames(jittered_targets):
     pretrain = PretrainConfig(flip=False)
     state = _fixed_state(tx, ("encoder", "pose_encoder", "depth_head", "pose_head",
                               "semantic_head", "instance_head"))
-    _, terms = jax.jit(functools.partial(steps.pretrain_step, net=net, tx=tx, pretrain=pretrain,
+    _, terms = jax.jit(functools.partial(pretraining.pretrain_step, net=net, tx=tx, pretrain=pretrain,
                                          loss=loss))(state, batch)
     _, k_jit, k_noise = jax.random.split(jax.random.fold_in(state.key, state.step), 3)
     frames = _float(batch["frames"])
-    jittered = steps.jitter_triplets(k_jit, frames, pretrain.color_jitter)
+    jittered = image_ops.jitter_triplets(k_jit, frames, pretrain.color_jitter)
     assert float(jnp.abs(jittered - frames).max()) > 0.05
     want, other = ([np.mean(t) for t in _reference_terms(net, state.params, (x,), (batch["k"],),
                                                          (k_noise,))]
@@ -502,8 +502,8 @@ def test_source_replay_frames_are_matched_one_by_one_to_the_online_frame():
     triplets = np.stack([rng.integers(0, 90 + 80 * f, (2, 16, 24, 3)) for f in range(3)],
                         axis=1).astype(np.uint8)
     refs = rng.integers(60, 256, (2, 20, 28, 3)).astype(np.uint8)
-    got = np.asarray(steps.match_triplets(triplets, refs)).astype(int)
-    joint = np.asarray(steps.match_triplets(triplets, refs, True)).astype(int)
+    got = np.asarray(image_ops.match_triplets(triplets, refs)).astype(int)
+    joint = np.asarray(image_ops.match_triplets(triplets, refs, True)).astype(int)
     for i in range(2):
         stacked = match_histograms(triplets[i].reshape(48, 24, 3), refs[i], channel_axis=-1)
         assert np.abs(joint[i] - stacked.reshape(3, 16, 24, 3).astype(int)).max() <= 1
@@ -516,11 +516,11 @@ def test_source_replay_frames_are_matched_one_by_one_to_the_online_frame():
 _PARALLEL = textwrap.dedent("""
     import json, sys
     import jax, jax.numpy as jnp, numpy as np, optax
-    from codeps_jax import steps
     from codeps_jax.config import LossesConfig, PretrainConfig
+    from codeps_jax.method import adaptation, image_ops, losses, pretraining
+    from codeps_jax.method.state import create_train_state, make_optimizer
     from codeps_jax.models.codeps import CoDEPSNet
     from codeps_jax.models.resnet import TEST_DEPTH
-    from codeps_jax.state import create_train_state, make_optimizer
     assert jax.device_count() == 2, jax.devices()
     fixed = sys.argv[1] == "fixed"
     if fixed:  # the tests' stand-in network, with a batch statistic (tests/ is on sys.path)
@@ -552,7 +552,7 @@ _PARALLEL = textwrap.dedent("""
             state = create_train_state(variables, tx=tx, trainable=tuple(variables["params"]),
                                        key=jax.random.PRNGKey(3))
         p0 = jax.device_get(state.params)
-        step = steps.make_pretrain_step(net, tx, pretrain, LossesConfig(), devices=devices)
+        step = pretraining.make_pretrain_step(net, tx, pretrain, LossesConfig(), devices=devices)
         state = step.place_state(state)
         state, terms = step(state, step.shard_batch(batch))
         update = jax.tree.map(lambda a, b: np.asarray(a) - b, jax.device_get(state.params), p0)
@@ -623,7 +623,7 @@ def test_supervised_depth_term_follows_the_flip_and_is_learned():
     tx = make_optimizer(1e-3)
     state = create_train_state(variables, tx=tx, trainable=tuple(variables["params"]),
                                key=jax.random.PRNGKey(3))
-    step = steps.make_pretrain_step(net, tx, pretrain, LossesConfig(), devices=jax.devices()[:1],
+    step = pretraining.make_pretrain_step(net, tx, pretrain, LossesConfig(), devices=jax.devices()[:1],
                                     warm_start=True)
     state = step.place_state(state)
     history = []
@@ -657,8 +657,8 @@ def test_warm_start_step_is_the_papers_step_plus_the_supervised_terms():
                               "semantic_head", "instance_head"))
     bind = lambda fn: jax.jit(functools.partial(fn, net=net, tx=tx, pretrain=pretrain,
                                                 loss=LossesConfig()))
-    _, paper = bind(steps.pretrain_step)(state, batch)
-    _, warm = bind(steps.warm_start_step)(state, {**batch, **truth})
+    _, paper = bind(pretraining.pretrain_step)(state, batch)
+    _, warm = bind(pretraining.warm_start_step)(state, {**batch, **truth})
     assert "depth_supervised" not in paper and "pose_supervised" not in paper
     for name in ("photometric", "smoothness", "ce", "center", "offset"):
         np.testing.assert_allclose(float(warm[name]), float(paper[name]), rtol=1e-6, err_msg=name)
@@ -678,7 +678,7 @@ def test_supervised_pretraining_needs_true_depth_and_motion():
     from codeps_jax.config import from_dict
     from codeps_jax.data.sample import Sample
     from codeps_jax.errors import UserError
-    from codeps_jax.pretrain import training_example
+    from codeps_jax.jobs.pretrain import training_example
 
     sample = Sample(frames=np.zeros((3, 8, 16, 3), np.uint8), intrinsics=(10.0, 10.0, 7.5, 3.5),
                     semantic=np.zeros((8, 16), np.uint8), instance=np.zeros((8, 16), np.int32),
@@ -700,10 +700,10 @@ def test_unmatched_source_replay_keeps_the_last_samples_in_their_own_colours(unm
     batch = make_batch(np.random.default_rng(4))
     adapt = AdaptConfig(color_jitter=NO_JITTER, unmatched_source_replay=unmatched)
     keys = jax.random.split(jax.random.PRNGKey(0))
-    x = jax.jit(functools.partial(steps._adapt_inputs, adapt=adapt, loss=LossesConfig()))(
+    x = jax.jit(functools.partial(adaptation._adapt_inputs, adapt=adapt, loss=LossesConfig()))(
         batch, *keys)
     refs = np.broadcast_to(batch["online"][1], (2,) + batch["online"].shape[1:])
-    matched = np.asarray(steps.match_triplets(batch["source"], refs))
+    matched = np.asarray(image_ops.match_triplets(batch["source"], refs))
     want = np.concatenate([matched[:2 - unmatched], batch["source"][2 - unmatched:]])
     np.testing.assert_allclose(np.asarray(x.group_s), want / 255.0, atol=1e-6)
     assert not np.array_equal(matched, batch["source"])  # the matching does change the frames

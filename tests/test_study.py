@@ -10,9 +10,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import stats
 
-from codeps_jax import study
 from codeps_jax.config import load_config
 from codeps_jax.errors import ConfigError
+from codeps_jax.jobs import study
 
 
 @given(st.lists(st.floats(-100, 100, allow_nan=False), min_size=2, max_size=12),
@@ -94,7 +94,7 @@ def test_arms_by_name_and_by_spec():
     assert sorted(online.overrides) == ["adapt.batch.mixed=0", "adapt.batch.source_replay=0",
                                         "adapt.batch.target_replay=0"]
     # every shipped ablation's overrides rebuild the ablation config on its own base
-    from codeps_jax.demo import packaged_config
+    from codeps_jax.jobs.demo import packaged_config
     for path in sorted(packaged_config("ablations").glob("*.yaml")):
         arm = study.shipped_arm(path.stem)
         via_overrides = load_config(packaged_config("cityscapes_to_kitti360.yaml"), arm.overrides)

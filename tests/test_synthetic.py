@@ -7,12 +7,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from codeps_jax import losses, report
 from codeps_jax.classes import NUM_CLASSES, SKY, THING_IDS
 from codeps_jax.data import synthetic
 from codeps_jax.data.sample import Sample
 from codeps_jax.errors import UserError
-from codeps_jax.geometry import Intrinsics
+from codeps_jax.method import losses
+from codeps_jax.method.geometry import Intrinsics
+from codeps_jax.report import pictures
 
 
 @pytest.fixture(scope="module")
@@ -99,7 +100,7 @@ def test_reprojection_with_true_depth_and_pose_is_photometrically_consistent(dom
 
 
 def test_photometric_loss_is_lowest_at_the_true_depth_and_pose():
-    """The self-supervised depth signal on this world: the JAX loss (codeps_jax.losses, not the
+    """The self-supervised depth signal on this world: the JAX loss (codeps_jax.method.losses, not the
     numpy warp above) fed the renderer's depth and camera poses beats wrong depths and no motion."""
     seq = synthetic.render_sequence("source", 8, (64, 128), seed=2)
     poses = seq["poses"]
@@ -258,7 +259,7 @@ def test_bad_arguments_raise_user_error():
 
 
 def test_contact_sheet_shape(source_seq):
-    sheet = report.contact_sheet(source_seq, (0, 5))
+    sheet = pictures.contact_sheet(source_seq, (0, 5))
     assert sheet.dtype == np.uint8 and sheet.shape == (2 * 64 + 2, 4 * 128 + 6, 3)
 
 

@@ -8,7 +8,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from codeps_jax.models.conv import Conv
+from codeps_jax.runtime.conv import Conv
 
 DECODER_CHANNELS = (16, 32, 64, 128, 256)
 # torch.nn.Conv2d's default init: kaiming_uniform(a=sqrt(5)) == uniform(+-1/sqrt(fan_in)).

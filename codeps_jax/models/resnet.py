@@ -7,7 +7,7 @@ from collections.abc import Sequence
 import flax.linen as nn
 import jax
 
-from codeps_jax.models.conv import Conv
+from codeps_jax.runtime.conv import Conv
 
 # Blocks per stage and whether the stage is made of bottleneck blocks (torchvision's table).
 STAGE_SIZES: dict[int, tuple[int, int, int, int]] = {

@@ -14,16 +14,17 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from codeps_jax import distributed, steps
-from codeps_jax.batches import panoptic_targets
-from codeps_jax.checkpoint import architecture_of, check_variables, save_model
 from codeps_jax.config import Config, dump_config, to_dict
-from codeps_jax.errors import BadFrameError, CheckpointError, UserError
-from codeps_jax.feed import check_size, open_data
-from codeps_jax.models.codeps import CoDEPSNet
+from codeps_jax.data.feed import check_size, open_data
 from codeps_jax.data.sample import resize_sample
-from codeps_jax.run_state import latest_run, load_run, save_run
-from codeps_jax.state import create_train_state, make_optimizer
+from codeps_jax.errors import BadFrameError, CheckpointError, UserError
+from codeps_jax.files.checkpoint import architecture_of, check_variables, save_model
+from codeps_jax.files.run_state import latest_run, load_run, save_run
+from codeps_jax.method import pretraining
+from codeps_jax.method.state import create_train_state, make_optimizer
+from codeps_jax.models.codeps import CoDEPSNet
+from codeps_jax.online.batches import panoptic_targets
+from codeps_jax.runtime import distributed
 
 log = logging.getLogger("codeps_jax")
 
@@ -134,8 +135,8 @@ def pretrain(config: Config, out_dir: Path, *, dataset: Any = None, variables: d
     `variables` (e.g. a loaded checkpoint: a pretraining to continue, converted weights) replace
     the random initialisation; they must fit the config's architecture. With
     `pretrain.loss_weights.depth_supervised` / `pose_supervised` > 0 the first
-    `pretrain.supervised_steps` steps are the warm start (`steps.warm_start_step`, not in the
-    paper), the rest the paper's pretraining (`steps.pretrain_step`); each phase starts from a
+    `pretrain.supervised_steps` steps are the warm start (`pretraining.warm_start_step`, not in the
+    paper), the rest the paper's pretraining (`pretraining.pretrain_step`); each phase starts from a
     fresh optimizer state.
 
     In a multi-process run (`distributed.initialize` first) every process calls this with the
@@ -189,7 +190,7 @@ def pretrain(config: Config, out_dir: Path, *, dataset: Any = None, variables: d
     for name, start, end, warm_start in phases:
         if done >= end:
             continue
-        step = steps.make_pretrain_step(net, tx, config.pretrain, config.losses,
+        step = pretraining.make_pretrain_step(net, tx, config.pretrain, config.losses,
                                         warm_start=warm_start)
         if done == start or phase_done != name:  # a new phase (not one resumed mid-way)
             state = state.replace(opt_state=tx.init(state.params))

@@ -12,9 +12,9 @@ import flax
 import jax.numpy as jnp
 import numpy as np
 
-from codeps_jax.checkpoint import architecture_of, save_model
 from codeps_jax.errors import CheckpointError, UserError
-from codeps_jax.models.codeps import MODULES, CoDEPSNet
+from codeps_jax.files.checkpoint import architecture_of, save_model
+from codeps_jax.models.codeps import CoDEPSNet, MODULES
 from codeps_jax.models.resnet import BOTTLENECK, STAGE_SIZES
 
 TORCH_MISSING = ("converting PyTorch weights needs the optional extra: "

@@ -12,9 +12,11 @@ from importlib import resources
 from pathlib import Path
 from typing import Sequence
 
-from codeps_jax import online, report, study
 from codeps_jax.config import Config, load_config, to_dict
 from codeps_jax.errors import CheckpointError
+from codeps_jax.jobs import study
+from codeps_jax.online import run as online
+from codeps_jax.report import plots, tables
 
 log = logging.getLogger("codeps_jax")
 
@@ -41,8 +43,8 @@ def pretrain_key(config: Config) -> str:
 
 def pretrained_model(config: Config, cache: Path):
     """(net, variables), from the cache when the same pretraining was done before."""
-    from codeps_jax.checkpoint import load_model
-    from codeps_jax.pretrain import pretrain
+    from codeps_jax.files.checkpoint import load_model
+    from codeps_jax.jobs.pretrain import pretrain
 
     where = cache / "pretrained" / pretrain_key(config)
     if (where / "architecture.json").is_file():
@@ -72,8 +74,8 @@ def run_demo(out: Path, cache: Path, *, full: bool = False, config_path: str | N
     results = {arm: json.loads((folder / "metrics.json").read_text()) for arm, folder in first.items()}
     curves = {arm: [json.loads(line) for line in open(folder / "curve.jsonl")]
               for arm, folder in first.items()}
-    report.write_metrics(out / "metrics.json", results)
-    report.plot_curve(curves, out / "curve.png")
+    tables.write_metrics(out / "metrics.json", results)
+    plots.plot_curve(curves, out / "curve.png")
     print(study.format_study_table(result))
     print(f"demo finished in {time.perf_counter() - t0:.0f} s; report in {out} (table.md, "
           f"study.json, study.png; the first stream's metrics.json and curve.png; each run under "
@@ -86,7 +88,7 @@ def run_study_job(config_path: str | Path, overrides: Sequence[str], arms: Seque
                   pretrain_seeds: Sequence[int] = (0,),
                   stream_sets: Sequence[str] = ("target.seed={}",),
                   checkpoint: Path | None = None, keep_models: bool = False) -> dict:
-    """`codeps-jax study`: the arms on every stream (see codeps_jax.study), each run an online
+    """`codeps-jax study`: the arms on every stream (see codeps_jax.jobs.study), each run an online
     adaptation of the pretrained model of its pretraining seed (made once per seed and cached,
     from the study's config with `seed` set to it) or of `checkpoint`.
 
@@ -100,7 +102,7 @@ def run_study_job(config_path: str | Path, overrides: Sequence[str], arms: Seque
     def model_of(seed: int):
         if seed not in models:
             if checkpoint is not None:
-                from codeps_jax.checkpoint import load_model
+                from codeps_jax.files.checkpoint import load_model
 
                 models[seed] = load_model(Path(checkpoint))
             else:

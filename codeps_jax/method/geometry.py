@@ -304,3 +304,8 @@ def warp_frame(
     valid = in_view(coords, image.shape[1:3]) & (points[..., 2:3] > 0)
     return warped, valid
 
+
+def intrinsics(k: jax.Array) -> Intrinsics:
+    """float [..., 4] (fx, fy, cx, cy) -> Intrinsics with fields of shape [...]."""
+    return Intrinsics(fx=k[..., 0], fy=k[..., 1], cx=k[..., 2], cy=k[..., 3])
+

@@ -9,7 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from codeps_jax.classes import IGNORE_LABEL
-from codeps_jax.geometry import Intrinsics, in_view, pixel_grid, sample
+from codeps_jax.config import ColorJitterConfig
+from codeps_jax.method.geometry import Intrinsics, in_view, pixel_grid, sample
 
 _GRAY = (0.2989, 0.587, 0.114)  # torchvision rgb_to_grayscale weights
 
@@ -432,3 +433,36 @@ def classmix_mask(key: jax.Array, labels: jax.Array, *, num_classes: int = 14) -
     rank = jnp.argsort(jnp.argsort(scores))
     chosen = present & (rank < (n + 1) // 2)
     return jnp.append(chosen, False)[safe]
+
+
+def to_float(images: jax.Array) -> jax.Array:
+    """uint8 -> float32 in [0, 1] (floats pass through)."""
+    if images.dtype == jnp.uint8:
+        return images.astype(jnp.float32) / 255.0
+    return images.astype(jnp.float32)
+
+
+def to_uint8(images: jax.Array) -> jax.Array:
+    return jnp.clip(jnp.round(images * 255.0), 0, 255).astype(jnp.uint8)
+
+
+def jitter_triplets(key: jax.Array, triplets: jax.Array, s: ColorJitterConfig) -> jax.Array:
+    """float [B, 3, H, W, 3] -> same; one set of factors per sample, shared by its frames."""
+    return color_jitter(key, triplets, brightness=s.brightness, contrast=s.contrast,
+                                  saturation=s.saturation, hue=s.hue)
+
+
+def match_triplets(triplets: jax.Array, references: jax.Array, jointly: bool = False) -> jax.Array:
+    """Histogram-matches each uint8 triplet [B, 3, H, W, 3] to a reference image [B, Hr, Wr, 3].
+
+    Each frame is matched to the reference on its own (the release: skimage's match_histograms
+    per frame). With `jointly` the three frames are matched as one image (stacked along the
+    height), so that they all receive the same intensity mapping.
+    """
+    b, f, h, w, c = triplets.shape
+    if jointly:
+        stacked = triplets.reshape(b, f * h, w, c)
+        return match_histograms(stacked, references).reshape(b, f, h, w, c)
+    return match_histograms(
+        triplets, jnp.broadcast_to(references[:, None], (b, f) + references.shape[1:]))
+

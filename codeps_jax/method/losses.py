@@ -15,7 +15,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from codeps_jax.geometry import Intrinsics, warp_frame
+from codeps_jax.config import PhotometricConfig
+from codeps_jax.method.geometry import Intrinsics, intrinsics, warp_frame
+from codeps_jax.models.codeps import normalize_imagenet
 
 SSIM_C1 = 0.01**2
 SSIM_C2 = 0.03**2
@@ -402,3 +404,28 @@ def supervised_pose_loss(pred: jax.Array, target: jax.Array) -> jax.Array:
                          f"{tuple(pred.shape)} and {tuple(target.shape)}")
     d = pred[..., :3, :].astype(jnp.float32) - target[..., :3, :].astype(jnp.float32)
     return jnp.mean(jnp.abs(d))
+
+
+def photometric_and_smoothness(frames: jax.Array, depth: jax.Array, disp: jax.Array,
+                               k: jax.Array, poses: jax.Array, key: jax.Array,
+                               s: PhotometricConfig) -> tuple[jax.Array, jax.Array]:
+    """Per-sample photometric and smoothness losses of triplets.
+
+    Args:
+      frames: float [B, 3, H, W, 3] in [0, 1], order (t-1, t, t+1): the images the losses
+        compare (the colour-jittered network inputs or the plain frames, as the caller chooses;
+        `PhotometricConfig.jittered_targets`).
+      depth, disp: float [B, H, W, 1] predicted for frame t.
+      k: float [B, 4] intrinsics; poses: float [B, 2, 4, 4] (t->t-1, t->t+1).
+    Returns:
+      (photometric [B], smoothness [B]).
+    """
+    if s.on_normalized:  # the release feeds ImageNet-normalised images to the loss
+        frames = normalize_imagenet(frames)
+    target = frames[:, 1]
+    neighbours = jnp.stack([frames[:, 0], frames[:, 2]], axis=1)
+    pe = photometric_loss(target, neighbours, depth, intrinsics(k), poses, key,
+                                 num_scales=s.num_scales, downscale=s.downscale)
+    sm = smoothness_loss(disp, target)
+    return pe, sm
+

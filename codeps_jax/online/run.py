@@ -8,7 +8,7 @@ worker thread updates (asynchronous.py).
 Then protocol 2 (the frozen adapted model on the last 30 % of the stream) and protocol 3 (the
 adapted model on the source validation split). The host-side work it drives lives beside it,
 nowhere in the jitted core: frames in feed.py, buffers and batches in batches.py, the protocols'
-metrics in evaluation.py, files in report.py.
+metrics in evaluation.py, files in pictures.py.
 """
 
 from __future__ import annotations
@@ -31,19 +31,23 @@ import numpy as np
 import optax
 from tqdm import tqdm
 
-from codeps_jax import asynchronous, batches, host_memory, program_cache, report, steps
-from codeps_jax.batches import build_source_buffer
-from codeps_jax.buffers import SourceBuffer, TargetBuffer
-from codeps_jax.checkpoint import architecture_of, save_model
 from codeps_jax.config import AdaptConfig, Config, EvalConfig, LossesConfig, StageConfig
+from codeps_jax.data.feed import Resized, check_size, checked_sample, first_hw, open_data
 from codeps_jax.data.sample import resize_sample
 from codeps_jax.errors import BadFrameError, CheckpointError, UserError
-from codeps_jax.evaluation import ProtocolMetrics, evaluate, exclude_ids, make_predict, panoptic_ground_truth
-from codeps_jax.feed import Resized, check_size, checked_sample, first_hw, open_data
+from codeps_jax.evaluation.protocols import (ProtocolMetrics, evaluate, exclude_ids, make_predict,
+                                             panoptic_ground_truth)
+from codeps_jax.files.checkpoint import architecture_of, save_model
+from codeps_jax.files.run_state import latest_run, load_run, save_run
+from codeps_jax.method import adaptation, image_ops, prediction
+from codeps_jax.method.state import TrainState, create_train_state, make_optimizer
 from codeps_jax.models.codeps import CoDEPSNet
-from codeps_jax.run_state import latest_run, load_run, save_run
-from codeps_jax.schedule import UpdateSchedule, novelty
-from codeps_jax.state import TrainState, create_train_state, make_optimizer
+from codeps_jax.online import asynchronous, batches
+from codeps_jax.online.batches import build_source_buffer
+from codeps_jax.online.buffers import SourceBuffer, TargetBuffer
+from codeps_jax.online.schedule import UpdateSchedule, novelty
+from codeps_jax.report import pictures, plots, tables
+from codeps_jax.runtime import host_memory, program_cache
 
 log = logging.getLogger("codeps_jax")
 
@@ -163,7 +167,7 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
     after every consumed online frame (benchmarks/soak.py samples memory and disk with it).
 
     `batching` provides `make_target_buffer`, `target_item`, `assemble_batch` and `batch_spec`
-    with the signatures of codeps_jax.batches (the default, the method): a hook for experiments
+    with the signatures of codeps_jax.online.batches (the default, the method): a hook for experiments
     that store more of each frame and hand the step more (experiments/ground_truth_mixing.py).
 
     The timings (prediction and update medians, the asynchronous mode's lags) go to timing.json,
@@ -187,14 +191,14 @@ def adapt(config: Config, net: CoDEPSNet, variables: dict, out_dir: Path, *, res
     if resume:
         _restore(run)
     with _CaughtSignals() as signals:
-        tb = report.TensorBoardLogger(out_dir / "tensorboard")
+        tb = plots.TensorBoardLogger(out_dir / "tensorboard")
         try:
             while run.stage_index < len(stages):
                 _adapt_stage(run, tb, signals, show_progress)
         except _Stop:
             log.warning("stopped by signal %s; resume with --resume", signals.received)
             if config.adapt.asynchronous:  # a live camera stops this way: the results so far
-                report.write_metrics(out_dir / "metrics.json", _interrupted_metrics(run))
+                tables.write_metrics(out_dir / "metrics.json", _interrupted_metrics(run))
                 _write_timing(out_dir, run)
             raise UserError(f"interrupted; checkpoint saved in {run.ckpt_root} "
                             f"(continue with --resume)") from None
@@ -370,9 +374,9 @@ def make_update_step(net: CoDEPSNet, tx: optax.GradientTransformation, adapt: Ad
     (`program_cache.CachedStep`) and a warm start does not trace it; `tx` must then be
     `make_optimizer(adapt.lr)`, as everywhere here: the key names the configuration, not `tx`."""
     if donate:
-        step = steps.make_adapt_step(net, tx, adapt, losses, post)
+        step = adaptation.make_adapt_step(net, tx, adapt, losses, post)
     else:
-        step = jax.jit(functools.partial(steps.adapt_step, net=net, tx=tx, adapt=adapt,
+        step = jax.jit(functools.partial(adaptation.adapt_step, net=net, tx=tx, adapt=adapt,
                                          loss=losses, post=post))
     if program_folder is not None and jax.process_count() == 1:
         # what the trace reads besides the arguments and the code
@@ -384,11 +388,11 @@ def make_update_step(net: CoDEPSNet, tx: optax.GradientTransformation, adapt: Ad
 
 def make_frame_predict(net: CoDEPSNet, config: Config) -> Callable:
     """The jitted prediction of one online frame `(params, stats, triplet uint8 [3, H, W, 3])`:
-    `steps.predict` of frame t (depth, semantics, panoptic, pooled features, batch of 1) and
+    `prediction.predict` of frame t (depth, semantics, panoptic, pooled features, batch of 1) and
     `pose_prev` [1, 4, 4], the camera motion t -> t-1 (eval-mode pose network)."""
     def predict_frame(params, stats, triplet):
-        out = steps.predict(net, params, stats, triplet[1:2], config.eval)
-        frames = steps.to_float(triplet)
+        out = prediction.predict(net, params, stats, triplet[1:2], config.eval)
+        frames = image_ops.to_float(triplet)
         pose = lambda tree: {k: tree[k] for k in ("pose_encoder", "pose_head")}
         (to_prev, _), _ = net.poses(pose(params), pose(stats), frames[0:1], frames[1:2],
                                     frames[1:2], train=False)
@@ -398,7 +402,7 @@ def make_frame_predict(net: CoDEPSNet, config: Config) -> Callable:
     return jax.jit(predict_frame)
 
 
-def _adapt_stage(run: _Run, tb: report.TensorBoardLogger, signals: _CaughtSignals,
+def _adapt_stage(run: _Run, tb: plots.TensorBoardLogger, signals: _CaughtSignals,
                  show_progress: bool) -> None:
     """The current stage from `run.position` on: its stream's adapted part frame by frame, then
     protocol 2 on the rest; the run moves on to the next stage (checkpointed at its start)."""
@@ -432,7 +436,7 @@ def _adapt_stage(run: _Run, tb: report.TensorBoardLogger, signals: _CaughtSignal
 
 
 def _synchronous_frames(run: _Run, step_fn: Callable | None, stage: StageConfig,
-                        tb: report.TensorBoardLogger, signals: _CaughtSignals, bar) -> None:
+                        tb: plots.TensorBoardLogger, signals: _CaughtSignals, bar) -> None:
     """The stage's adapted frames from `run.position` on, each predicted, scored, offered to the
     target buffer and (as the schedule says) updated on, one after the other."""
     config, n_adapt = run.config, run.streams[run.stage_index].adapt_frames
@@ -518,7 +522,7 @@ def _predict_frame(run: _Run, state: TrainState, sample) -> dict:
 
 
 def _asynchronous_frames(run: _Run, step_fn: Callable, stage: StageConfig,
-                         tb: report.TensorBoardLogger, signals: _CaughtSignals, bar) -> None:
+                         tb: plots.TensorBoardLogger, signals: _CaughtSignals, bar) -> None:
     """The stage's adapted frames from `run.position` on, as they arrive (`adapt.fps` on
     `run.clock`): the main thread predicts each with the newest published parameters, scores it
     and offers it to the target buffer and to the update worker, which updates on the newest
@@ -627,7 +631,7 @@ def _point(run: _Run, i: int, **extra) -> dict:
     return point
 
 
-def _record_frame(run: _Run, out: dict, i: int, tag: int, tb: report.TensorBoardLogger, bar,
+def _record_frame(run: _Run, out: dict, i: int, tag: int, tb: plots.TensorBoardLogger, bar,
                   done_here: int, t0: float, *, updated: bool = True) -> None:
     """The frame's point on the curve (running protocol-1 metrics, the loss) and its logs (the
     progress bar shows the frames per second of the `done_here` frames since `t0`). With a
@@ -736,10 +740,10 @@ def timing_summary(run: _Run) -> dict:
 
 
 def _write_timing(out_dir: Path, run: _Run) -> None:
-    report.write_metrics(out_dir / "timing.json", timing_summary(run))
+    tables.write_metrics(out_dir / "timing.json", timing_summary(run))
 
 
-def _write_outputs(out_dir: Path, run: _Run, metrics: dict, tb: report.TensorBoardLogger) -> None:
+def _write_outputs(out_dir: Path, run: _Run, metrics: dict, tb: plots.TensorBoardLogger) -> None:
     """metrics.json, table.md, curve.png, curve.jsonl, the last TensorBoard scalars, pictures of
     the last stage's protocol-2 frames and the adapted (EMA) model."""
     ema, stats = run.state.ema_params, run.state.batch_stats
@@ -748,7 +752,7 @@ def _write_outputs(out_dir: Path, run: _Run, metrics: dict, tb: report.TensorBoa
                               for k in ("miou", "pq", "abs_rel")
                               if metrics[p] and metrics[p].get(k) is not None})
     tb.close()
-    report.write_report(out_dir, {run.method: metrics}, {run.method: run.curve}, metrics=metrics)
+    plots.write_report(out_dir, {run.method: metrics}, {run.method: run.curve}, metrics=metrics)
     _write_timing(out_dir, run)
     with open(out_dir / "curve.jsonl", "w") as f:
         for point in run.curve:
@@ -784,4 +788,4 @@ def _write_pictures(out_dir, initial, ema, stats, target, hw, n_adapt, n_total, 
         images.append(img)
         before.append({"depth": b["depth"][0], "panoptic": b["panoptic"][0]})
         after.append({"depth": a["depth"][0], "panoptic": a["panoptic"][0]})
-    report.write_pictures(out_dir, shown, images, before, after)
+    pictures.write_pictures(out_dir, shown, images, before, after)

@@ -14,10 +14,11 @@ import cv2
 import jax
 import numpy as np
 
-from codeps_jax import report, steps
-from codeps_jax.checkpoint import load_model
 from codeps_jax.data.sample import resize_image
 from codeps_jax.errors import BadFrameError, UserError
+from codeps_jax.files.checkpoint import load_model
+from codeps_jax.method import prediction
+from codeps_jax.report import pictures
 
 log = logging.getLogger("codeps_jax")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".tif", ".tiff")
@@ -88,8 +89,8 @@ def predict_files(checkpoint: Path, out: Path, *, image=None, folder=None, video
     """Runs the model on the inputs and writes the outputs; returns the number of frames written."""
     net, variables = load_model(checkpoint)
     params, stats = variables["params"], variables["batch_stats"]
-    run = jax.jit(lambda p, s, x: steps.predict(net, p, s, x))
-    pose = jax.jit(lambda p, s, a, b: steps.predict_pose(net, p, s, a, b))
+    run = jax.jit(lambda p, s, x: prediction.predict(net, p, s, x))
+    pose = jax.jit(lambda p, s, a, b: prediction.predict_pose(net, p, s, a, b))
 
     def prepare(rgb):
         if size is not None:
@@ -128,8 +129,8 @@ def predict_files(checkpoint: Path, out: Path, *, image=None, folder=None, video
         if intrinsics is not None:
             result["intrinsics"] = np.asarray(intrinsics, np.float32)
         np.savez_compressed(out / f"{stem}.npz", **result)
-        report.save_png(out / f"{stem}_depth.png", report.colorize_depth(result["depth"]))
-        report.save_png(out / f"{stem}_panoptic.png", report.panoptic_overlay(rgb, result["panoptic"]))
+        pictures.save_png(out / f"{stem}_depth.png", pictures.colorize_depth(result["depth"]))
+        pictures.save_png(out / f"{stem}_panoptic.png", pictures.panoptic_overlay(rgb, result["panoptic"]))
 
     last_index = (len(items) - 1) if items is not None else None
     for index, (stem, rgb) in enumerate(stream):

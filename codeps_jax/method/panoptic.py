@@ -134,7 +134,7 @@ def panoptic_labels(
     Thing pixels with an instance id become ``class * label_divisor + k`` (``k = id %
     label_divisor``); stuff pixels ``class * label_divisor``; thing pixels without an instance id
     (crowd regions) too, ``class * label_divisor``, which
-    :class:`codeps_jax.metrics.PanopticAccumulator` treats as the class's crowd region (as
+    :class:`codeps_jax.evaluation.metrics.PanopticAccumulator` treats as the class's crowd region (as
     panopticapi: neither matched nor missed); void pixels become ``ignore_label * label_divisor``.
     So that crowd keeps ``k = 0`` to itself, an instance with ``k = 0`` (Cityscapes counts from 0)
     takes the smallest ``k >= 1`` its class does not use.

@@ -10,12 +10,13 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from codeps_jax.buffers import SourceBuffer, TargetBuffer, effective_capacity, rare_class_sample, random_sample
 from codeps_jax.config import Config
+from codeps_jax.data.feed import intrinsics_array
 from codeps_jax.data.sample import Sample, resize_sample
 from codeps_jax.errors import BadFrameError, UserError
-from codeps_jax.feed import intrinsics_array
-from codeps_jax.panoptic import instance_targets
+from codeps_jax.method.panoptic import instance_targets
+from codeps_jax.online.buffers import (SourceBuffer, TargetBuffer, effective_capacity,
+                                       random_sample, rare_class_sample)
 
 log = logging.getLogger("codeps_jax")
 

@@ -374,13 +374,13 @@ def run_study(config: Config, arms: Sequence[Arm], streams: Sequence[str], out: 
 
 
 def source_fingerprint() -> str:
-    from codeps_jax.program_cache import code_fingerprint
+    from codeps_jax.runtime.program_cache import code_fingerprint
 
     return code_fingerprint()[:12]
 
 
 def _write_json(path: Path, obj) -> None:
-    from codeps_jax.report import write_metrics
+    from codeps_jax.report.tables import write_metrics
 
     write_metrics(path, obj)
 
@@ -477,7 +477,7 @@ def plot_forest(study: Mapping, path: Path) -> None:
 
 
 def write_outputs(out: Path, study: Mapping) -> None:
-    from codeps_jax.report import write_text
+    from codeps_jax.report.tables import write_text
 
     _write_json(out / "study.json", study)
     write_text(out / "table.md", "# Study\n\n" + format_study_table(study))

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import jax
 
-from codeps_jax.models import conv
+from codeps_jax.runtime import conv
 
 log = logging.getLogger("codeps_jax")
 

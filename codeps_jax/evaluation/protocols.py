@@ -12,14 +12,15 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from codeps_jax import steps
 from codeps_jax.classes import CLASS_NAMES, NUM_CLASSES, THING_IDS
 from codeps_jax.config import Config, EvalConfig
 from codeps_jax.data.sample import Sample
 from codeps_jax.errors import BadFrameError, UserError
-from codeps_jax.metrics import DepthAccumulator, PanopticAccumulator, SemanticAccumulator, depth_errors
+from codeps_jax.evaluation.metrics import (DepthAccumulator, PanopticAccumulator,
+                                           SemanticAccumulator, depth_errors)
+from codeps_jax.method import prediction
+from codeps_jax.method.panoptic import instance_targets, panoptic_fusion, panoptic_labels
 from codeps_jax.models.codeps import CoDEPSNet
-from codeps_jax.panoptic import instance_targets, panoptic_fusion, panoptic_labels
 
 log = logging.getLogger("codeps_jax")
 
@@ -139,7 +140,7 @@ def exclude_ids(config: Config) -> tuple[int, ...]:
 
 def make_predict(net: CoDEPSNet, config: Config) -> Callable:
     """The jitted frozen-model prediction `(params, stats, images) -> outputs` with `config.eval`."""
-    return jax.jit(lambda params, stats, images: steps.predict(net, params, stats, images,
+    return jax.jit(lambda params, stats, images: prediction.predict(net, params, stats, images,
                                                                config.eval))
 
 
