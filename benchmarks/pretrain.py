@@ -117,7 +117,7 @@ def measure(count: str, args) -> dict:
         batch = step.shard_batch(host_batch)
         if run is None:  # with several processes: until every one has compiled
             with conv_implementation(args.conv):
-                run = distributed.compiled_together(step, state, batch, name="pretrain step",
+                run = distributed.compiled_together(step.jitted, state, batch, name="pretrain step",
                                                     timeout_s=600)
         state, terms = run(state, batch)
         jax.block_until_ready(terms)

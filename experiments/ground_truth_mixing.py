@@ -4,8 +4,9 @@ The online loop of CoDEPS with one change: the two mixed images paste the target
 instead of the EMA model's pseudo-labels (the target buffer keeps each frame's labels for that).
 On a labelled stream this bounds what the cross-domain mixing can give; the gap to CoDEPS is the
 cost of the pseudo-labels' errors (docs/synthetic_study.md). Everything else is the package's:
-the loop takes this module's `GroundTruthMixing` as its `batching`, and the adaptation step uses
-a batch's `mix_target_labels` in place of its pseudo-labels.
+the loop takes this module's `GroundTruthMixing` as its `batching` (`batches.Batching`): its
+batches carry `mix_target_labels`, and its `mix_labels` rule hands those to the adaptation step's
+mixes in place of the EMA model's pseudo-labels.
 
 Run from the repository root (the target must have semantic labels):
 
@@ -21,6 +22,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
+import jax.numpy as jnp
 import numpy as np
 
 from codeps_jax.cli import default_cache, enable_compilation_cache
@@ -56,9 +58,8 @@ class _Drawn:
         return self.buffer.get(indices)
 
 
-class GroundTruthMixing:
-    """The `batching` of `online.adapt` for this diagnostic (codeps_jax.online.batches's functions,
-    plus the labels)."""
+class GroundTruthMixing(batches.MethodBatching):
+    """The `batching` of `online.adapt` for this diagnostic: the method's, plus the labels."""
 
     @staticmethod
     def make_target_buffer(config: Config, hw: tuple[int, int], feature_dim: int) -> TargetBuffer:
@@ -105,6 +106,11 @@ class GroundTruthMixing:
         batch["mix_target_labels"] = np.stack(rows).astype(np.uint8)
         return batch
 
+    @staticmethod
+    def mix_labels(ema_logits, batch, mixing):
+        """The labels the batch carries, in place of the EMA model's pseudo-labels (traced)."""
+        return batch["mix_target_labels"].astype(jnp.int32)
+
 
 def run(config: Config, checkpoint: Path, out: Path, **adapt_kwargs) -> dict:
     """The online run of `config` from the model at `checkpoint` with ground-truth mixing;
@@ -115,7 +121,7 @@ def run(config: Config, checkpoint: Path, out: Path, **adapt_kwargs) -> dict:
             net.encoder_depth, net.pose_encoder_depth, net.num_classes):
         raise UserError(f"checkpoint {str(checkpoint)!r} does not fit the config's model {m}")
     adapt_kwargs.setdefault("method", METHOD)
-    return online.adapt(config, net, variables, Path(out), batching=GroundTruthMixing,
+    return online.adapt(config, net, variables, Path(out), batching=GroundTruthMixing(),
                         **adapt_kwargs)
 
 

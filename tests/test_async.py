@@ -163,7 +163,7 @@ def _adapt(model, out, fakes, monkeypatch, *overrides, resume=False, clock=None)
     monkeypatch.setattr(online, "make_frame_predict", fakes.frame_predict)
     monkeypatch.setattr(online, "make_predict", fakes.predict)
     monkeypatch.setattr(online, "make_update_step", fakes.update_step)
-    monkeypatch.setattr(online, "_feature_dim", lambda net, variables, hw: 512)
+    monkeypatch.setattr(online, "feature_dim", lambda net, variables, hw: 512)
     monkeypatch.setattr(online, "save_model", lambda *a, **k: None)  # checks the real layout
     net, variables = model
     return online.adapt(_config(*overrides), net, variables, out, target=FakeStream(),
@@ -252,9 +252,9 @@ def test_asynchronous_predicts_every_frame_once_in_order(model, tmp_path, monkey
     assert timing["predictions"] == N_ADAPT and timing["asynchronous"]
     # frames offered while the worker was busy gave way to newer ones, unseen
     assert timing["displaced_frames"] >= N_ADAPT - 3
+    # the template is any state of the same shapes
     restored, host = load_run(latest_run(tmp_path / "checkpoints"),
-                              online._start_run  # noqa: the abstract state is any same-shaped state
-                              and jax.tree.map(np.asarray, _state_template(model)))
+                              jax.tree.map(np.asarray, _state_template(model)))
     assert int(restored.step) == m["updates"] and host["schedule"]["updates"] == m["updates"]
 
 
@@ -357,7 +357,7 @@ def _adapt_stream(model, out, fakes, monkeypatch, stream):
     monkeypatch.setattr(online, "make_frame_predict", fakes.frame_predict)
     monkeypatch.setattr(online, "make_predict", fakes.predict)
     monkeypatch.setattr(online, "make_update_step", fakes.update_step)
-    monkeypatch.setattr(online, "_feature_dim", lambda net, variables, hw: 512)
+    monkeypatch.setattr(online, "feature_dim", lambda net, variables, hw: 512)
     monkeypatch.setattr(online, "save_model", lambda *a, **k: None)
     net, variables = model
     return online.adapt(_config(), net, variables, out, target=stream, show_progress=False)

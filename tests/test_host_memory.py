@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from codeps_jax.runtime import host_memory
+from codeps_jax.runtime import compiled, host_memory
 from codeps_jax.runtime.host_memory import SWITCH, TUNABLE, wants_reexec, with_huge_pages
 
 needs_huge_pages = pytest.mark.skipif(not host_memory.huge_pages_available(),
@@ -101,22 +101,26 @@ def test_huge_pages_cut_the_page_faults_of_a_large_array():
     assert plain >= 16384 > 10 * huge, (plain, huge)
 
 
-def test_compile_then_trim_compiles_once_trims_once_and_computes_the_same(monkeypatch):
+def test_a_step_compiles_once_trims_once_and_computes_the_same(monkeypatch):
+    """`compiled.Step`: its first call compiles, trims the heap, then runs; later calls neither
+    trace nor trim again, and every call computes what the function does."""
     traces, trims = [], []
     monkeypatch.setattr(host_memory, "trim", lambda: trims.append(1) or True)
 
     def f(x, y):
         traces.append(1)
-        return jnp.sin(x) * y["a"]
+        return jnp.sin(x) * y["a"], x.sum()
 
-    jitted = jax.jit(f, donate_argnums=(0,))
-    step = host_memory.compile_then_trim(jitted)
+    step = compiled.Step(f, donate=True)
     y = {"a": jnp.arange(5.0)}
     expected = np.sin(np.ones(5)) * np.arange(5.0)
+    assert not step.compiled
     for i in range(3):
-        np.testing.assert_allclose(step(jnp.ones(5), y), expected, rtol=1e-6)
+        out, total = step(jnp.ones(5), y)
+        np.testing.assert_allclose(out, expected, rtol=1e-6)
+        assert float(total) == 5.0
         assert (len(traces), len(trims)) == (1, 1), i  # no second trace after lower().compile()
-    assert step.lower == jitted.lower and step.__name__ == "f"
+    assert step.compiled and step.loaded is None  # no program folder
 
 
 def test_compile_ahead_from_shapes_then_calls_neither_trace_nor_compile(monkeypatch, caplog):
@@ -127,9 +131,9 @@ def test_compile_ahead_from_shapes_then_calls_neither_trace_nor_compile(monkeypa
 
     def ahead_step(state, batch):
         traces.append(1)
-        return {"w": state["w"] + batch["x"].astype(jnp.float32).sum(), "n": state["n"] + 1}
+        return {"w": state["w"] + batch["x"].astype(jnp.float32).sum(), "n": state["n"] + 1}, ()
 
-    step = host_memory.compile_then_trim(jax.jit(ahead_step, donate_argnums=(0,)))
+    step = compiled.Step(ahead_step, donate=True)
     make_state = lambda: {"w": jnp.arange(3.0), "n": jnp.zeros((), jnp.int32)}
     batch = {"x": np.full((2, 4), 3, np.uint8)}
     compiles = lambda: sum("Compiling jit(ahead_step)" in r.getMessage() for r in caplog.records)
@@ -139,7 +143,7 @@ def test_compile_ahead_from_shapes_then_calls_neither_trace_nor_compile(monkeypa
         assert (len(traces), len(trims), compiles()) == (1, 1, 1)
         state = make_state()
         for _ in range(3):
-            state = step(state, batch)
+            state, _ = step(state, batch)
         assert (len(traces), len(trims), compiles()) == (1, 1, 1)
     np.testing.assert_allclose(state["w"], np.arange(3.0) + 3 * 24.0)
     assert int(state["n"]) == 3

@@ -11,6 +11,7 @@ import pytest
 from codeps_jax.config import from_dict
 from codeps_jax.errors import CheckpointError
 from codeps_jax.files.run_state import list_checkpoints
+from codeps_jax.runtime import compiled
 from codeps_jax.jobs import pretrain
 from codeps_jax.models.resnet import TEST_DEPTH
 
@@ -85,9 +86,8 @@ def _stand_in_step(net, tx, pretrain_config, loss, devices=None, *, warm_start=F
     @jax.jit
     def step(state, batch):
         return state, {"loss": 0.0, "ce": 0.0, "photometric": 0.0}
-    step.place_state = lambda state: state
-    step.shard_batch = lambda batch: batch
-    return step
+    return compiled.DataParallelStep(step, shard_batch=lambda batch: batch,
+                                     place_state=lambda state: state)
 
 
 def test_resume_refuses_another_run(run, tmp_path, monkeypatch):

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from codeps_jax.runtime import host_memory, program_cache
+from codeps_jax.runtime import compiled, program_cache
 from codeps_jax.runtime.conv import conv_implementation
 
 
@@ -66,7 +66,7 @@ def _assert_same(a, b):
 def test_a_stored_program_runs_the_step_without_tracing_it(tmp_path, caplog):
     """As the online loop runs it (compiled ahead from shapes, then called with a fresh state and
     host batches): the first start traces the step once and stores it, the second (a new
-    CachedStep, the same folder) loads it and never traces; both give the plain jitted step's
+    step, the same folder) loads it and never traces; both give the plain jitted step's
     values over three steps, consume the donated state, and compile nothing after the compile
     ahead (the arguments' placement changes from the first call to the next)."""
     plain = jax.jit(_Step())
@@ -77,9 +77,7 @@ def test_a_stored_program_runs_the_step_without_tracing_it(tmp_path, caplog):
 
     for start, loaded in ((1, False), (2, True)):
         fn = _Step()
-        cached = program_cache.CachedStep(jax.jit(fn, donate_argnums=0), "stand-in", tmp_path,
-                                          donate=True)
-        step = host_memory.compile_then_trim(cached)
+        step = compiled.Step(fn, donate=True, program=("stand-in", tmp_path))
         step.compile_ahead(*shapes)
         state = _copy(_state())
         caplog.clear()
@@ -91,7 +89,7 @@ def test_a_stored_program_runs_the_step_without_tracing_it(tmp_path, caplog):
                 _assert_same(out, expected[k + 1][1])
                 assert jax.tree.leaves(given)[0].is_deleted()
         assert "jit(call)" not in caplog.text, caplog.text
-        assert cached.loaded is loaded and len(fn.traces) == (0 if loaded else 1), start
+        assert step.loaded is loaded and len(fn.traces) == (0 if loaded else 1), start
     assert len(list(tmp_path.glob("*.jaxexport"))) == 1
 
 

@@ -26,28 +26,18 @@ CONFIGS = ROOT / "codeps_jax" / "configs"
 
 def lowered_text(config) -> str | None:
     """The update step's StableHLO text for `config` (None where the config makes no update)."""
-    import dataclasses
-
     from codeps_jax.jobs.pretrain import build_net
-    from codeps_jax.method.state import create_train_state, make_optimizer
+    from codeps_jax.method.state import make_optimizer
     from codeps_jax.online import batches
-    from codeps_jax.online import run as online
+    from codeps_jax.online.run import fresh_state, stage_update_step, stages_of
 
     if not config.adapt.updates or config.method == "pretrain":
         return None
-    net = build_net(config)
+    net, tx = build_net(config), make_optimizer(config.adapt.lr)
     hw_t = config.target.hw or (32, 64)
     hw_s = (config.source.hw or (32, 64)) if config.adapt.batch.source_replay else (1, 1)
-    stage = online._stages(config)[0]
-    tx = make_optimizer(config.adapt.lr)
-    adapt = dataclasses.replace(config.adapt, ema=dataclasses.replace(config.adapt.ema,
-                                                                      alpha=stage.ema_alpha))
-    step = online.make_update_step(net, tx, adapt, config.losses, config.eval,
-                                   donate=not config.adapt.asynchronous, program_folder=None)
-    new_state = lambda v: create_train_state(v, tx=tx, trainable=config.adapt.trainable.modules(),
-                                             key=jax.random.PRNGKey(config.seed),
-                                             motion_window=config.adapt.motion_gate.window)
-    state = jax.eval_shape(new_state, net.abstract_variables())
+    step = stage_update_step(config, net, tx, stages_of(config)[0])
+    state = jax.eval_shape(lambda v: fresh_state(config, tx, v), net.abstract_variables())
     batch = batches.abstract_batch(batches.batch_spec(config, hw_t, hw_s))
     return step.lower(state, batch).as_text()
 

@@ -203,7 +203,7 @@ def pretrain(config: Config, out_dir: Path, *, dataset: Any = None, variables: d
             batch = step.shard_batch(stack(examples))
             if run is None:  # the processes start the phase together, each having compiled
                 run = distributed.compiled_together(
-                    step, state, batch, name=f"{name} step",
+                    step.jitted, state, batch, name=f"{name} step",
                     timeout_s=config.distributed.initialization_timeout_s)
             state, terms = run(state, batch)
             if it % config.pretrain.log_every == 0 or it == config.pretrain.steps - 1:

@@ -12,7 +12,7 @@ the device; intrinsics travel as float32 [..., 4] = (fx, fy, cx, cy)."""
 from __future__ import annotations
 
 import functools
-from typing import Mapping, NamedTuple
+from typing import Callable, Mapping, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -42,6 +42,17 @@ def pseudo_labels(logits: jax.Array, confidence_threshold: float = 0.0) -> jax.A
         return labels
     confident = jnp.max(jax.nn.softmax(logits, axis=-1), axis=-1) >= confidence_threshold
     return jnp.where(confident, labels, IGNORE_LABEL)
+
+
+def ema_pseudo_labels(ema_logits: jax.Array, batch: Mapping[str, jax.Array],
+                      mixing: MixingConfig) -> jax.Array:
+    """The labels the method's mixes paste: the EMA model's pseudo-labels int32 [n, H, W] of its
+    logits [n, H, W, C] of the online frame and of target-replay frame 0 (`batch` unused: a
+    `MixLabels` rule may read labels the batch carries)."""
+    return pseudo_labels(ema_logits, mixing.confidence_threshold)
+
+
+MixLabels = Callable[[jax.Array, Mapping[str, jax.Array], MixingConfig], jax.Array]
 
 
 def mixed_images(key, *, source_t, source_sem, source_k, mix_targets, mix_target_labels,
@@ -248,7 +259,7 @@ def _adaptation_loss(tp, *, p0, stats0, feats_t0, feats_s0, group_sem, mixed_lab
 
 def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPSNet,
                tx: optax.GradientTransformation, adapt: AdaptConfig, loss: LossesConfig,
-               post: EvalConfig):
+               post: EvalConfig, mix_labels: MixLabels = ema_pseudo_labels):
     """One online update: everything for one incoming frame in one call.
 
     Args:
@@ -259,12 +270,10 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
           an empty slot while the target buffer is still filling);
         source uint8 [Ns, 3, Hs, Ws, 3]; source_k float [Ns, 4]; source_semantic uint8 [Ns, Hs, Ws];
           source_weights float [Ns, Hs, Ws] (CE pixel weights: 3 small instances, 0 void);
-        optionally mix_target_labels uint8 [min(2, 1 + Nt), Ht, Wt]: labels of the online frame
-          and of target-replay frame 0 that the mixes paste in place of the EMA model's
-          pseudo-labels (a hook for diagnostics such as experiments/ground_truth_mixing.py, not
-          part of the method; a batch without the key compiles the method's step).
       adapt, loss: the adaptation and loss options; post: the panoptic post-processing of the
         predictions (center_threshold, nms_kernel, top_k).
+      mix_labels: the labels the two mixes paste, from the EMA model's logits of the online frame
+        and of target-replay frame 0 (the method: its pseudo-labels, `ema_pseudo_labels`).
     Returns:
       (new state, outputs): outputs hold the EMA model's protocol-1 predictions of the online frame
       *before* the update (depth [Ht, Wt], semantic, panoptic, center, offset), the pooled encoder
@@ -286,10 +295,7 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
     ema = state.ema_params
     n_ema = min(2, 1 + nt)
     ema_logits = net.semantics(ema["semantic_head"], jax.tree.map(lambda f: f[:n_ema], feats_t0))
-    if "mix_target_labels" in batch:  # labels given by the batch (a diagnostic's hook)
-        pseudo = batch["mix_target_labels"].astype(jnp.int32)
-    else:
-        pseudo = pseudo_labels(ema_logits, adapt.mixing.confidence_threshold)  # [n_ema, Ht, Wt]
+    pseudo = mix_labels(ema_logits, batch, adapt.mixing)  # [n_ema, Ht, Wt]
     preds = predict_panoptic(net, ema, stats0, jax.tree.map(lambda f: f[:1], feats_t0), post,
                              logits=ema_logits[:1])
 

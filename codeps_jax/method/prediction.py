@@ -5,14 +5,14 @@ steps and the evaluation use them. Images arrive as uint8 or float NHWC."""
 from __future__ import annotations
 
 import functools
-from typing import Mapping
+from typing import Callable, Mapping
 
 import jax
 import jax.numpy as jnp
 
 from codeps_jax.classes import LABEL_DIVISOR, THING_IDS
 from codeps_jax.method import panoptic
-from codeps_jax.config import (EvalConfig)
+from codeps_jax.config import EvalConfig
 from codeps_jax.method.image_ops import to_float
 from codeps_jax.models.codeps import CoDEPSNet, pooled_features
 
@@ -84,3 +84,19 @@ def predict_pose(net: CoDEPSNet, params: Mapping, batch_stats: Mapping, cur: jax
                                 train=False)
     return to_next
 
+
+
+def make_frame_predict(net: CoDEPSNet, post: EvalConfig) -> Callable:
+    """The jitted prediction of one online frame `(params, stats, triplet uint8 [3, H, W, 3])`:
+    `predict` of frame t (depth, semantics, panoptic, pooled features, batch of 1) and
+    `pose_prev` [1, 4, 4], the camera motion t -> t-1 (eval-mode pose network)."""
+    def predict_frame(params, stats, triplet):
+        out = predict(net, params, stats, triplet[1:2], post)
+        frames = to_float(triplet)
+        pose = lambda tree: {k: tree[k] for k in ("pose_encoder", "pose_head")}
+        (to_prev, _), _ = net.poses(pose(params), pose(stats), frames[0:1], frames[1:2],
+                                    frames[1:2], train=False)
+        out["pose_prev"] = to_prev
+        return out
+
+    return jax.jit(predict_frame)

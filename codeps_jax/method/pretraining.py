@@ -4,17 +4,16 @@
 from __future__ import annotations
 
 import functools
-from typing import Any, Mapping
+from typing import Mapping
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from codeps_jax.method import geometry, image_ops, losses
 from codeps_jax.config import (LossesConfig,
                                PhotometricConfig, PretrainConfig)
+from codeps_jax.runtime import compiled
 from codeps_jax.models.codeps import CoDEPSNet
 from codeps_jax.method.state import (TrainState, all_finite, update_if)
 from codeps_jax.method.geometry import intrinsics
@@ -174,46 +173,11 @@ def warm_start_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: C
 
 def make_pretrain_step(net: CoDEPSNet, tx: optax.GradientTransformation,
                        pretrain: PretrainConfig, loss: LossesConfig,
-                       devices: list | None = None, *, warm_start: bool = False):
+                       devices: list | None = None, *,
+                       warm_start: bool = False) -> compiled.DataParallelStep:
     """The pretraining step (`warm_start`: the warm start's), data-parallel over `devices`
-    (default: all, every process's in a multi-process run).
-
-    The batch is sharded along its first axis over a 1-D mesh ("data"), the state replicated;
-    XLA's SPMD partitioner inserts the gradient all-reduce (and synchronises BatchNorm statistics,
-    which are computed over the global batch), so the result equals the single-device step.
-    The returned step has `shard_batch` (a host batch -> the mesh; in a multi-process run each
-    process passes its own rows, process 0's first, and gets the global batch) and `place_state`
-    (a state -> replicated on the mesh; every process passes the same).
-    """
-    devices = list(devices or jax.devices())
-    mesh = Mesh(np.array(devices), ("data",))
-    replicated = NamedSharding(mesh, PartitionSpec())
-    data = NamedSharding(mesh, PartitionSpec("data"))
+    (default: all, every process's in a multi-process run; `compiled.data_parallel`): the
+    result equals the single-device step."""
     fn = warm_start_step if warm_start else pretrain_step
-    step = jax.jit(functools.partial(fn, net=net, tx=tx, pretrain=pretrain, loss=loss),
-                   in_shardings=(replicated, data), out_shardings=(replicated, replicated),
-                   donate_argnums=(0,))
-    processes = jax.process_count()
-
-    def shard_batch(batch: Mapping[str, Any]) -> dict:
-        b = next(iter(batch.values())).shape[0] * processes
-        if b % len(devices):
-            raise ValueError(f"batch size {b} is not divisible by the {len(devices)} devices")
-        if processes == 1:
-            return jax.device_put(dict(batch), data)
-        return {k: jax.make_array_from_process_local_data(data, np.asarray(v), (b,) + v.shape[1:])
-                for k, v in batch.items()}
-
-    def place_state(state: TrainState) -> TrainState:
-        if processes == 1:
-            return jax.device_put(state, replicated)
-
-        def put(x):
-            x = np.asarray(jax.device_get(x))
-            return jax.make_array_from_callback(x.shape, replicated, lambda index: x[index])
-        return jax.tree.map(put, state)
-
-    step.shard_batch = shard_batch  # type: ignore[attr-defined]
-    step.place_state = place_state  # type: ignore[attr-defined]
-    return step
-
+    return compiled.data_parallel(functools.partial(fn, net=net, tx=tx, pretrain=pretrain,
+                                                    loss=loss), devices)

@@ -1,10 +1,14 @@
 """The host side of the training batches: panoptic targets, the replay buffers' items and
-contents, and the fixed-shape adaptation batch of one online frame."""
+contents, and the fixed-shape adaptation batch of one online frame.
+
+`Batching` is what the online run asks of them; `MethodBatching` (this module's functions) is the
+method's, and an experiment that stores more of each frame and hands the step more implements its
+own (experiments/ground_truth_mixing.py)."""
 
 from __future__ import annotations
 
 import logging
-from typing import Any
+from typing import Any, Protocol
 
 import jax
 import numpy as np
@@ -14,6 +18,7 @@ from codeps_jax.config import Config
 from codeps_jax.data.feed import intrinsics_array
 from codeps_jax.data.sample import Sample, resize_sample
 from codeps_jax.errors import BadFrameError, UserError
+from codeps_jax.method.adaptation import MixLabels, ema_pseudo_labels
 from codeps_jax.method.panoptic import instance_targets
 from codeps_jax.online.buffers import (SourceBuffer, TargetBuffer, effective_capacity,
                                        random_sample, rare_class_sample)
@@ -113,7 +118,7 @@ def batch_spec(config: Config, target_hw: tuple[int, int], source_hw: tuple[int,
 
 def abstract_batch(spec: dict) -> dict:
     """A `batch_spec` ({name: (shape, dtype)}) as {name: jax.ShapeDtypeStruct}: the batch argument
-    a step compiles from ahead of the first batch (`host_memory.compile_then_trim`)."""
+    a step compiles from ahead of the first batch (`compiled.Step.compile_ahead`)."""
     return {k: jax.ShapeDtypeStruct(shape, dtype) for k, (shape, dtype) in spec.items()}
 
 
@@ -153,3 +158,32 @@ def assemble_batch(sample: Sample, target_buffer: TargetBuffer, source_buffer: S
     batch["source_semantic"] = src["semantic"]
     batch["source_weights"] = src["semantic_weights"]
     return batch
+
+
+class Batching(Protocol):
+    """Where the online run's target-buffer items and update batches come from, and which labels
+    the update's mixes paste (the signatures of this module's functions)."""
+
+    def make_target_buffer(self, config: Config, hw: tuple[int, int],
+                           feature_dim: int) -> TargetBuffer: ...
+
+    def target_item(self, sample: Sample, hw: tuple[int, int], config: Config) -> dict: ...
+
+    def batch_spec(self, config: Config, target_hw: tuple[int, int],
+                   source_hw: tuple[int, int]) -> dict: ...
+
+    def assemble_batch(self, sample: Sample, target_buffer: TargetBuffer,
+                       source_buffer: SourceBuffer, config: Config) -> dict: ...
+
+    @property
+    def mix_labels(self) -> MixLabels: ...
+
+
+class MethodBatching:
+    """The method's batching: this module's functions, and the EMA model's pseudo-labels."""
+
+    make_target_buffer = staticmethod(make_target_buffer)
+    target_item = staticmethod(target_item)
+    batch_spec = staticmethod(batch_spec)
+    assemble_batch = staticmethod(assemble_batch)
+    mix_labels = staticmethod(ema_pseudo_labels)

@@ -12,19 +12,17 @@ computed value.
 
 `trim` hands the memory that the compiler freed back to the system: glibc keeps it otherwise
 (about 3 GB after compiling the adaptation step at ResNet-101), and the step's own arrays come
-from fresh mappings on top of it. `compile_then_trim` wraps a jitted function so that its first
-call compiles, trims, and only then runs.
+from fresh mappings on top of it (`compiled.Step` trims once its program is compiled).
 """
 
 from __future__ import annotations
 
 import ctypes
-import functools
 import os
 import platform
 import sys
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Mapping
 
 TUNABLE = "glibc.malloc.hugetlb"
 SWITCH = "CODEPS_JAX_HUGE_PAGES"
@@ -93,32 +91,3 @@ def trim() -> bool:
     if _glibc_version() is None:
         return False
     return bool(ctypes.CDLL(None).malloc_trim(0))
-
-
-def compile_then_trim(jitted: Any) -> Callable:
-    """`jitted` (a `jax.jit` function) whose first call compiles it ahead (`lower().compile()`,
-    which fills jax's caches: the call after it neither traces nor compiles again), `trim`s, then
-    runs: the compiler's freed memory is gone before the program's arrays are allocated. Later
-    calls go straight to `jitted`; `.lower` is `jitted`'s.
-
-    `.compile_ahead(*shapes)` does the compile and the trim earlier, from the arguments' shapes
-    alone (`jax.ShapeDtypeStruct` trees, no sharding: the calls' arguments are placed by jax
-    as these are): called before the arguments exist, the compiler's working set is not on
-    top of them. The first call then neither traces nor compiles."""
-    compiled_once = False
-
-    def compile_ahead(*args, **kwargs) -> None:
-        nonlocal compiled_once
-        jitted.lower(*args, **kwargs).compile()
-        trim()
-        compiled_once = True
-
-    @functools.wraps(jitted)
-    def call(*args, **kwargs):
-        if not compiled_once:
-            compile_ahead(*args, **kwargs)
-        return jitted(*args, **kwargs)
-
-    call.lower = jitted.lower
-    call.compile_ahead = compile_ahead
-    return call
