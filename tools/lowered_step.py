@@ -46,6 +46,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", help="write {config: sha256} here")
     ap.add_argument("--compare", help="a JSON written before: exit 1 when a hash differs")
+    ap.add_argument("--only", nargs="*", help="these configs (names as printed) instead of all")
     args = ap.parse_args(argv)
     from codeps_jax.config import load_config
 
@@ -53,6 +54,8 @@ def main(argv=None) -> int:
     hashes = {}
     for path in sorted(CONFIGS.rglob("*.yaml")):
         name = str(path.relative_to(CONFIGS))
+        if args.only and name not in args.only:
+            continue
         text = lowered_text(load_config(path))
         hashes[name] = None if text is None else hashlib.sha256(text.encode()).hexdigest()
         print(f"{name}: {hashes[name]}", flush=True)
@@ -60,7 +63,8 @@ def main(argv=None) -> int:
         Path(args.json).write_text(json.dumps(hashes, indent=1, sort_keys=True) + "\n")
     if args.compare:
         before = json.loads(Path(args.compare).read_text())
-        differ = sorted(k for k in set(before) | set(hashes) if before.get(k) != hashes.get(k))
+        names = set(hashes) if args.only else set(before) | set(hashes)
+        differ = sorted(k for k in names if before.get(k) != hashes.get(k))
         print("identical" if not differ else f"differ: {', '.join(differ)}")
         return 1 if differ else 0
     return 0

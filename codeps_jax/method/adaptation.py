@@ -180,46 +180,39 @@ def _mixes(k_mix: jax.Array, batch: Mapping[str, jax.Array], x: _AdaptInputs, ps
     return jnp.concatenate([x.group_s[:, 1], mixed], axis=0), mixed_labels, m
 
 
-def _adaptation_loss(tp, *, p0, stats0, feats_t0, feats_s0, group_sem, mixed_labels, m: int,
-                     x: _AdaptInputs, batch: Mapping[str, jax.Array], k_noise: jax.Array,
-                     window_full: jax.Array, window_mean: jax.Array, net: CoDEPSNet,
-                     adapt: AdaptConfig, loss: LossesConfig):
-    """The adaptation loss of the trainable parameters `tp`: photometric + smoothness over the
-    online, target-replay and source-replay triplets (the motion gate and empty slots weighted
-    out), bootstrapped cross-entropy on the source frames and the mixes.
+def _pose_passes(net: CoDEPSNet, p, stats: dict, x: _AdaptInputs, train: bool):
+    """The relative poses (t->t-1, t->t+1) of the source-replay triplets [Ns, 2, 4, 4] (None
+    without) and of the online and target-replay ones [1 + Nt, 2, 4, 4]; `stats` takes the pose
+    network's new statistics when it trains.
 
-    Returns (total, (terms, the trainable modules' new batch statistics, the online frame's motion
-    magnitude, gated)).
+    The pose network runs on each group in its own pass, in the release's order: source replay,
+    the online triplet alone, target replay. In training mode each pass normalises with its own
+    batch statistics and updates the running ones in turn; while the target buffer is empty
+    (filler slots only) the release has no target-replay pass, so that update is dropped.
     """
-    trainable = adapt.trainable.modules()
-    nt, ns = x.nt, x.ns
-    group_t, group_s = x.group_t, x.group_s
-    p = {**p0, **tp}
-    stats = dict(stats0)
-    if "encoder" in trainable:  # GUDA-style variant: the shared encoder learns from depth
-        feats_t, st = encode_frames(net, p, stats, group_t[:, 1], True)
-        stats["encoder"] = st
-        feats_s = encode_frames(net, p, stats, group_sem, True)[0] if ns else None
-    else:
-        feats_t, feats_s = feats_t0, feats_s0
-    # The pose network runs on each group in its own pass, in the release's order: source
-    # replay, the online triplet alone, target replay. In training mode each pass normalises
-    # with its own batch statistics and updates the running ones in turn; while the target
-    # buffer is empty (filler slots only) the release has no target-replay pass, so that
-    # update is dropped.
-    train_pose = "pose_encoder" in trainable
-    if ns:
-        poses_s, st = pair_poses(net, p, stats, group_s, train_pose)
-        if train_pose:
+    poses_s = None
+    if x.ns:
+        poses_s, st = pair_poses(net, p, stats, x.group_s, train)
+        if train:
             stats.update(st)
-    poses_t, st = pair_poses(net, p, stats, group_t[:1], train_pose)
-    if train_pose:
+    poses_t, st = pair_poses(net, p, stats, x.group_t[:1], train)
+    if train:
         stats.update(st)
-    if nt:
-        poses_r, st = pair_poses(net, p, stats, group_t[1:], train_pose)
-        if train_pose:
+    if x.nt:
+        poses_r, st = pair_poses(net, p, stats, x.group_t[1:], train)
+        if train:
             stats.update(select_tree(jnp.any(x.target_valid > 0), st, pose_variables(stats)))
         poses_t = jnp.concatenate([poses_t, poses_r], axis=0)
+    return poses_s, poses_t
+
+
+def _depth_terms(net: CoDEPSNet, p, feats_t, feats_s, poses_s, poses_t, x: _AdaptInputs,
+                 batch: Mapping[str, jax.Array], k_noise: jax.Array, window_full: jax.Array,
+                 window_mean: jax.Array, adapt: AdaptConfig, loss: LossesConfig):
+    """Photometric and smoothness losses (scalars) over the online, target-replay and
+    source-replay triplets, the motion gate and empty slots weighted out; also the online frame's
+    motion magnitude and whether the gate dropped it."""
+    ns = x.ns
     disp_t, depth_t = net.depth(p["depth_head"], feats_t)
     kn_t, kn_s = jax.random.split(k_noise)
     pe_t, sm_t = photometric_and_smoothness(x.frames_t, depth_t, disp_t, x.k_t, poses_t, kn_t,
@@ -237,7 +230,13 @@ def _adaptation_loss(tp, *, p0, stats0, feats_t0, feats_s0, group_sem, mixed_lab
     w = jnp.concatenate([jnp.where(gated, 0.0, 1.0)[None], x.target_valid, jnp.ones((ns,))])
     pe = _weighted_mean(jnp.concatenate([pe_t, pe_s]), w)
     sm = _weighted_mean(jnp.concatenate([sm_t, sm_s]), w)
+    return pe, sm, magnitude, gated
 
+
+def _semantic_terms(net: CoDEPSNet, p, feats_s, batch: Mapping[str, jax.Array], mixed_labels,
+                    ns: int, m: int, loss: LossesConfig):
+    """Bootstrapped cross-entropy (scalars) on the source-replay frames and on the `m` mixes
+    (`feats_s`: features of the source frames followed by the mixes)."""
     bce = functools.partial(losses.bootstrapped_cross_entropy,
                             top_k_fraction=loss.semantic_loss.top_k,
                             on_probabilities=loss.semantic_loss.on_probabilities)
@@ -249,12 +248,64 @@ def _adaptation_loss(tp, *, p0, stats0, feats_t0, feats_s0, group_sem, mixed_lab
     if m:
         ce_mix = bce(logits[ns:], mixed_labels.astype(jnp.int32),
                      jnp.ones(mixed_labels.shape, jnp.float32))
+    return ce_source, ce_mix
+
+
+def _adaptation_loss(tp, *, p0, stats0, feats_t0, feats_s0, group_sem, mixed_labels, m: int,
+                     x: _AdaptInputs, batch: Mapping[str, jax.Array], k_noise: jax.Array,
+                     window_full: jax.Array, window_mean: jax.Array, net: CoDEPSNet,
+                     adapt: AdaptConfig, loss: LossesConfig):
+    """The adaptation loss of the trainable parameters `tp`: photometric + smoothness over the
+    online, target-replay and source-replay triplets (the motion gate and empty slots weighted
+    out), bootstrapped cross-entropy on the source frames and the mixes.
+
+    Returns (total, (terms, the trainable modules' new batch statistics, the online frame's motion
+    magnitude, gated)).
+    """
+    trainable = adapt.trainable.modules()
+    ns = x.ns
+    p = {**p0, **tp}
+    stats = dict(stats0)
+    if "encoder" in trainable:  # GUDA-style variant: the shared encoder learns from depth
+        feats_t, st = encode_frames(net, p, stats, x.group_t[:, 1], True)
+        stats["encoder"] = st
+        feats_s = encode_frames(net, p, stats, group_sem, True)[0] if ns else None
+    else:
+        feats_t, feats_s = feats_t0, feats_s0
+    poses_s, poses_t = _pose_passes(net, p, stats, x, "pose_encoder" in trainable)
+    pe, sm, magnitude, gated = _depth_terms(net, p, feats_t, feats_s, poses_s, poses_t, x, batch,
+                                            k_noise, window_full, window_mean, adapt, loss)
+    ce_source, ce_mix = _semantic_terms(net, p, feats_s, batch, mixed_labels, ns, m, loss)
     lw = adapt.loss_weights
     total = (lw.depth_recon * pe + lw.depth_smooth * sm
              + lw.semantic_source * ce_source + lw.semantic_mix * ce_mix)
     terms = {"loss": total, "photometric": pe, "smoothness": sm, "ce_source": ce_source,
              "ce_mix": ce_mix}
     return total, (terms, {k: stats[k] for k in stats if k in trainable}, magnitude, gated)
+
+
+def _guarded_update(state: TrainState, tx: optax.GradientTransformation, tp, grads, new_stats,
+                    accepted: jax.Array, adapt: AdaptConfig):
+    """(params, EMA params, batch statistics, optimiser state) after one guarded update of the
+    trainable parameters `tp` by `grads`; an update with a non-finite loss or gradient
+    (`accepted` False) leaves them as they were."""
+    trainable, p0, ema, stats0 = (adapt.trainable.modules(), state.params, state.ema_params,
+                                  state.batch_stats)
+    # A module neither trained nor averaged is the student's, unchanged: the EMA model keeps its
+    # copy (create_train_state made it; no step changes either) instead of copying it again.
+    kept = {m: ema[m] for m in ema if m not in trainable and m not in adapt.ema.modules}
+
+    def update():
+        updates, opt_state = tx.update(grads, state.opt_state, tp)
+        new_tp = optax.apply_updates(tp, updates)
+        new_ema = ema_update(ema, {m: p for m, p in {**p0, **new_tp}.items() if m not in kept},
+                             alpha=adapt.ema.alpha, modules=adapt.ema.modules)
+        return new_tp, new_ema, new_stats, opt_state
+
+    new_tp, new_ema, new_stats, opt_state = update_if(
+        accepted, update, (tp, {m: ema[m] for m in ema if m not in kept},
+                           {m: stats0[m] for m in new_stats}, state.opt_state))
+    return {**p0, **new_tp}, {**new_ema, **kept}, {**stats0, **new_stats}, opt_state
 
 
 def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPSNet,
@@ -316,29 +367,16 @@ def adapt_step(state: TrainState, batch: Mapping[str, jax.Array], *, net: CoDEPS
     tp = trainable_subtree(p0, trainable)
     grads, (terms, new_stats, magnitude, gated) = jax.grad(loss_fn, has_aux=True)(tp)
     accepted = all_finite(terms["loss"], grads)
-    # A module neither trained nor averaged is the student's, unchanged: the EMA model keeps its
-    # copy (create_train_state made it; no step changes either) instead of copying it again.
-    kept = {m: ema[m] for m in ema if m not in trainable and m not in adapt.ema.modules}
-
-    def update():
-        updates, opt_state = tx.update(grads, state.opt_state, tp)
-        new_tp = optax.apply_updates(tp, updates)
-        new_ema = ema_update(ema, {m: p for m, p in {**p0, **new_tp}.items() if m not in kept},
-                             alpha=adapt.ema.alpha, modules=adapt.ema.modules)
-        return new_tp, new_ema, new_stats, opt_state
-
-    new_tp, new_ema, new_stats, opt_state = update_if(
-        accepted, update, (tp, {m: ema[m] for m in ema if m not in kept},
-                           {m: stats0[m] for m in new_stats}, state.opt_state))
-
+    params, ema_params, batch_stats, opt_state = _guarded_update(state, tx, tp, grads, new_stats,
+                                                                 accepted, adapt)
     add = accepted & ~gated & jnp.isfinite(magnitude)
     slot = state.motion_count % state.motion_window.shape[0]
     window = jnp.where(add, state.motion_window.at[slot].set(magnitude), state.motion_window)
     new_state = state.replace(
         step=state.step + 1,
-        params={**p0, **new_tp},
-        ema_params={**new_ema, **kept},
-        batch_stats={**stats0, **new_stats},
+        params=params,
+        ema_params=ema_params,
+        batch_stats=batch_stats,
         opt_state=opt_state,
         motion_window=window,
         motion_count=state.motion_count + add.astype(jnp.int32),
