@@ -3,7 +3,8 @@
 The networks are the plain-PyTorch copy of the release's architecture in
 `tests/torch_release_model.py` (ResNet encoder, depth / semantic / instance heads, ResNet-18 pose
 network). The losses, the mixing and the optimizer step are written here with torch ops. Two
-workloads (see benchmarks/README.md for the list of passes and where the release makes them):
+workloads (the list of passes and where the release makes them: "What torch_reference.py
+computes" in docs/notes/benchmarks_log.md):
 
   release  what the release computes per frame: 16 encoder passes over 31 images (the encoder
            runs on all three frames of every sample, on the unused augmented copies and again in

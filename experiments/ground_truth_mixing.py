@@ -3,7 +3,7 @@
 The online loop of CoDEPS with one change: the two mixed images paste the target's own labels
 instead of the EMA model's pseudo-labels (the target buffer keeps each frame's labels for that).
 On a labelled stream this bounds what the cross-domain mixing can give; the gap to CoDEPS is the
-cost of the pseudo-labels' errors (docs/synthetic_study.md). Everything else is the package's:
+cost of the pseudo-labels' errors (docs/notes/synthetic_study.md). Everything else is the package's:
 the loop takes this module's `GroundTruthMixing` as its `batching` (`batches.Batching`): its
 batches carry `mix_target_labels`, and its `mix_labels` rule hands those to the adaptation step's
 mixes in place of the EMA model's pseudo-labels.

@@ -3,7 +3,7 @@
 # field of view, warm light, more vegetation and terrain), with the paper's pretraining only
 # (self-supervised depth from random weights). Sized to finish on a 2-core CPU in minutes:
 # ResNet-18, small images, a short pretraining; the method's settings are the paper's, buffers
-# scaled to the stream. The 32-pixel experiments of docs/synthetic_study.md used it; on it CoDEPS
+# scaled to the stream. The 32-pixel experiments of docs/notes/synthetic_study.md used it; on it CoDEPS
 # is behind "only source" (`codeps-jax demo --config experiments/configs/synthetic_kitti_32.yaml`).
 method: codeps
 seed: 0
