@@ -10,12 +10,13 @@ from pathlib import Path
 from types import SimpleNamespace
 
 # The tests compile a few hundred programs, most of them small, and compiling is most of their
-# time. Two XLA:CPU settings make that cheaper: its older loop emitters (about 1.6x faster to
-# compile than its default fusion emitters) and LLVM's optimisation level 1 for the generated
-# kernels instead of XLA's 3 (the tiny adaptation step: 43 s to compile against 72 s, and no slower to
-# run). Level 0 would compile faster still (24 s) but, with the older emitters, miscompiles
-# (test_image_ops' identity warp comes out zero on a row). Set before jax starts its backend, and
-# inherited by the CLI and benchmark subprocesses.
+# time. Two XLA:CPU settings make that cheaper: its older loop emitters (faster to compile the
+# tests' small programs than its default fusion emitters) and LLVM's optimisation level 1 for the
+# generated kernels instead of XLA's 3 (faster to compile the tiny adaptation step, and no slower
+# to run; both flags on the full step: benchmarks/README.md, "XLA:CPU flags"). Level 0 would
+# compile faster still but, with the older emitters, miscompiles (test_image_ops' identity warp
+# comes out zero on a row). Set before jax starts its backend, and inherited by the CLI and
+# benchmark subprocesses.
 # CODEPS_TEST_XLA_DEFAULTS=1 runs the tests with XLA's own defaults, as a user's program runs.
 FAST_COMPILE_FLAGS = ("--xla_cpu_use_fusion_emitters=false", "--xla_backend_optimization_level=1")
 if os.environ.get("CODEPS_TEST_XLA_DEFAULTS") != "1":
@@ -53,8 +54,8 @@ def untrained_checkpoint(tmp_path_factory) -> Path:
 def adapt_step_tiny() -> SimpleNamespace:
     """The one real adaptation step of the default test run, shared by every test that needs a
     step of the actual network (plumbing: compile-once, frozen modules, EMA, gate, NaN guard,
-    pose passes). Compiling an adaptation step costs minutes of CPU on this machine whatever the
-    network's size (the losses, warps, mixes and post-processing dominate), so tests of other
+    pose passes). Compiling an adaptation step is among the costliest things a test does whatever
+    the network's size (the losses, warps, mixes and post-processing dominate), so tests of other
     options build their own step on a stand-in network or are marked slow.
 
     The test-only network (TEST_DEPTH encoders), EMA alpha 0.9, post-processing top_k 16; it

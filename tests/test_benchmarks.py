@@ -18,7 +18,7 @@ pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
 BENCH = ROOT / "benchmarks"
-TIMEOUT_S = 1800  # a ResNet-18 step compiles in 1-3 min on a 2-core CPU; a script compiles 1-3
+TIMEOUT_S = 1800  # a guard against a hung script, far above what a script's compiles need
 
 # The scripts import the codeps_jax of this checkout (a script's own folder, not the working
 # directory, heads sys.path, so an installed copy elsewhere would win otherwise).

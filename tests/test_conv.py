@@ -88,8 +88,9 @@ def test_gradients_match_xla(h, w, k, stride, depthwise, seed):
 
 # The test-only one-block-per-stage ResNet holds every convolution shape of ResNet-18 (each stage's
 # strided first conv, its stride-1 conv, the 1x1 projection). Both compile the whole network's
-# gradient twice (a minute of CPU each), so they run with the slow tests; the default run checks
-# every kind of convolution (dense, strided, dilated, depthwise, grouped, gradients) above.
+# gradient twice (this file's costliest compiles), so they run with the slow tests; the default
+# run checks every kind of convolution (dense, strided, dilated, depthwise, grouped, gradients)
+# above.
 @pytest.mark.slow
 @pytest.mark.parametrize("depth", [TEST_DEPTH, 18])
 def test_network_outputs_and_parameter_gradients_match_xla(depth):
@@ -109,7 +110,7 @@ def test_network_outputs_and_parameter_gradients_match_xla(depth):
                 + jnp.mean(inst["center"] * inst["offset"][..., :1]))
 
     # Both jitted (XLA's convolution is the reference either way): eagerly, the reference
-    # dispatches and compiles each operation on its own (60 s against 23 s jitted on 2 cores).
+    # dispatches and compiles each operation on its own, slower than one jitted program.
     grad = jax.jit(jax.value_and_grad(loss), static_argnums=1)
     ref_v, ref_g = grad(params, "xla")
     ours_v, ours_g = grad(params, "im2col")

@@ -53,8 +53,8 @@ def _release_file(tmp_path: Path, model: ReleaseModel) -> Path:
     return path
 
 
-# The ResNet-101 parity and the second image size compile a network each (~20-50 s on 2 cores):
-# they run with the slow tests; the default run keeps ResNet-18 at one size.
+# The ResNet-101 parity and the second image size compile a network each: they run with the
+# slow tests; the default run keeps ResNet-18 at one size.
 @pytest.fixture(scope="module", params=[(18, True), pytest.param((101, False), marks=pytest.mark.slow)],
                 ids=["resnet18", "resnet101"])
 def converted(request, tmp_path_factory):

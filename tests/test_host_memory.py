@@ -149,8 +149,40 @@ def test_compile_ahead_from_shapes_then_calls_neither_trace_nor_compile(monkeypa
     assert int(state["n"]) == 3
 
 
-def test_trim_runs():
-    assert isinstance(host_memory.trim(), bool)
+TRIM = """
+import ctypes
+from codeps_jax.runtime import host_memory
+libc = ctypes.CDLL(None)
+libc.malloc.restype = ctypes.c_void_p
+libc.malloc.argtypes = [ctypes.c_size_t]
+libc.free.argtypes = [ctypes.c_void_p]
+def resident():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * 4096
+base = resident()
+blocks = [libc.malloc(4096) for _ in range(16384)]  # 64 MiB far below the mmap threshold: heap
+for block in blocks:
+    ctypes.memset(block, 1, 4096)
+pin = libc.malloc(4096)  # above them, so that the heap cannot shrink from its top on free
+for block in blocks:
+    libc.free(block)
+kept = resident()
+released = host_memory.trim()
+print(released, (kept - base) / 2 ** 20, (kept - resident()) / 2 ** 20)
+"""
+
+
+@pytest.mark.skipif(sys.platform != "linux" or host_memory._glibc_version() is None,
+                    reason="needs Linux with glibc")
+def test_trim_hands_freed_heap_memory_back():
+    """64 MiB of small blocks freed below a live one stay resident (glibc keeps them); `trim`
+    releases them and says so."""
+    env = {k: v for k, v in os.environ.items() if k != "GLIBC_TUNABLES"}
+    out = subprocess.run([sys.executable, "-c", TRIM], env=env, check=True, capture_output=True,
+                         text=True).stdout.split()
+    released, kept_mib, dropped_mib = out[0], float(out[1]), float(out[2])
+    assert kept_mib > 48, kept_mib
+    assert released == "True" and dropped_mib > 48, (released, dropped_mib)
 
 
 def test_the_side_by_side_comparison_runs_torch_with_both_mallocs():

@@ -50,7 +50,7 @@ def assert_same(a, b):
         assert np.array_equal(np.asarray(x), np.asarray(y)), jax.tree_util.keystr(path)
 
 
-@pytest.mark.slow  # compiles the warm-start and the pretraining step: minutes of CPU
+@pytest.mark.slow  # compiles the real network's warm-start and pretraining steps
 def test_resumed_run_equals_uninterrupted(run, tmp_path):
     """One warm-start step then two of the pretraining; stopped after step 1 of the pretraining
     phase (its optimizer state restored) and, with 3 samples (triplets of 5 frames) in batches
@@ -82,7 +82,7 @@ def test_resumed_twice_across_the_phase_switch(run, tmp_path):
 
 def _stand_in_step(net, tx, pretrain_config, loss, devices=None, *, warm_start=False):
     """A pretraining step that leaves the state as it is: what the refusals below read is the
-    checkpoint's bookkeeping, not its weights, and compiling the real step costs a minute."""
+    checkpoint's bookkeeping, not its weights, and the real step's compile would dominate."""
     @jax.jit
     def step(state, batch):
         return state, {"loss": 0.0, "ce": 0.0, "photometric": 0.0}

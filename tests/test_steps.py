@@ -3,7 +3,7 @@ EMA in closed form, the motion gate, the NaN guard, and data-parallel pretrainin
 
 The adaptation tests of the actual network share one compiled step (conftest's adapt_step_tiny:
 the test-only network, target 32x96, source 32x64); tests of other options use a stand-in network
-(_FixedNet), and the ones that need another program of the actual network are marked slow.
+(helpers.FixedNet), and the ones that need another program of the actual network are marked slow.
 """
 
 import functools
@@ -24,7 +24,8 @@ from codeps_jax.config import (AdaptConfig, ColorJitterConfig, EmaConfig, EvalCo
 from codeps_jax.method.state import create_train_state, ema_update, make_optimizer, update_if
 from codeps_jax.models.codeps import CoDEPSNet
 from codeps_jax.models.resnet import TEST_DEPTH
-from helpers import HS, HT, K_S, WS, WT, make_batch, panning_frames
+from helpers import (HS, HT, K_S, WS, WT, BatchStatNet, FixedNet, fixed_state, make_batch,
+                     panning_frames)
 
 ALPHA = 0.9
 ADAPT = AdaptConfig(ema=EmaConfig(alpha=ALPHA))
@@ -264,7 +265,7 @@ def _pose_bn1_moments(kernel, triplets):
     return out
 
 
-@pytest.mark.slow  # traces and compiles the step's pose passes on their own (40-50 s)
+@pytest.mark.slow  # traces and compiles the step's pose passes on their own
 def test_pose_network_runs_each_group_in_its_own_pass(setup):
     """Online triplet, target replay and source replay go through the train-mode pose network in
     separate passes (the release): the online pose is that of the online triplet alone, whatever
@@ -312,67 +313,10 @@ def test_pose_network_runs_each_group_in_its_own_pass(setup):
     check(state.batch_stats["pose_encoder"], (source, online))
 
 
-class _FixedNet:
-    """A stand-in for CoDEPSNet with its functions: the features are the images, depth (a ramp)
-    and camera motion are set by its parameters. Steps built on it compile quickly and show which images reach
-    the losses and the mixes."""
-
-    def encode(self, params, batch_stats, images, *, train):
-        return (images * params["w"],), batch_stats
-
-    def depth(self, params, features):
-        b, h, w = features[0].shape[:3]
-        ramp = jnp.linspace(0.1, 0.3, h)[:, None, None]  # nearer towards the bottom
-        disp = jnp.broadcast_to(ramp, (b, h, w, 1)) + params["b"]
-        return disp, 1.0 / (0.01 + 9.99 * disp)
-
-    def semantics(self, params, features):
-        return jnp.zeros(features[0].shape[:3] + (14,)) + params["b"]
-
-    def instances(self, params, batch_stats, features, *, train):
-        zeros = jnp.zeros(features[0].shape[:3] + (1,)) + params["b"]
-        return {"center": zeros, "offset": jnp.concatenate([zeros, zeros], -1)}, batch_stats
-
-    def poses(self, params, batch_stats, prev, cur, nxt, *, train):
-        t = params["pose_head"]["t"]
-        to_next = jnp.broadcast_to(jnp.eye(4), (cur.shape[0], 4, 4)).at[:, :3, 3].set(t)
-        return (to_next.at[:, :3, 3].set(-t), to_next), batch_stats
-
-
-class _BatchStatNet(_FixedNet):
-    """_FixedNet whose training-mode encoder subtracts its batch's mean image (and keeps it as its
-    batch statistic, as BatchNorm), and whose disparity depends on the features."""
-
-    STATS = ("encoder", "pose_encoder", "depth_head", "pose_head", "semantic_head",
-             "instance_head")
-
-    def encode(self, params, batch_stats, images, *, train):
-        if not train:
-            return (images * params["w"],), batch_stats
-        mean = jnp.mean(images, axis=(0, 1, 2))
-        return ((images - mean) * params["w"],), {"mean": mean}
-
-    def depth(self, params, features):
-        disp, _ = super().depth(params, features)
-        disp = disp + 0.05 * jnp.tanh(jnp.mean(features[0], -1, keepdims=True))
-        return disp, 1.0 / (0.01 + 9.99 * disp)
-
-
-def _fixed_state(tx, trainable, batch_stat=False):
-    params = {"encoder": {"w": jnp.ones(())}, "pose_encoder": {"w": jnp.zeros(())},
-              "depth_head": {"b": jnp.zeros(())}, "pose_head": {"t": jnp.array([0.02, 0.0, 0.05])},
-              "semantic_head": {"b": jnp.zeros(14)}, "instance_head": {"b": jnp.zeros(())}}
-    stats = {m: {} for m in ("encoder", "pose_encoder", "pose_head", "instance_head")}
-    if batch_stat:  # _BatchStatNet's
-        stats["encoder"] = {"mean": jnp.zeros(3)}
-    return create_train_state({"params": params, "batch_stats": stats}, tx=tx,
-                              trainable=trainable, key=jax.random.PRNGKey(1), motion_window=4)
-
-
 def _reference_terms(net, params, groups, ks, keys, photometric=PhotometricConfig()):
     """Per-sample (photometric, smoothness) of each group of triplets, concatenated, from the
     fixed net's depth and motion: the loss functions called on their own."""
-    terms = jax.jit(losses.photometric_and_smoothness, static_argnums=6)  # eager: ~10x slower
+    terms = jax.jit(losses.photometric_and_smoothness, static_argnums=6)  # eager dispatches per op
     pes, sms = [], []
     for frames, k, key in zip(groups, ks, keys):
         disp, depth = net.depth(params["depth_head"], (frames[:, 1],))
@@ -385,7 +329,7 @@ def _reference_terms(net, params, groups, ks, keys, photometric=PhotometricConfi
     return np.concatenate(pes), np.concatenate(sms)
 
 
-@pytest.mark.slow  # compiles a step of its own with recording losses (40 s)
+@pytest.mark.slow  # compiles a step of its own with recording losses
 def test_adaptation_losses_and_mixes_see_the_images_the_release_uses(monkeypatch):
     """With a jitter that changes the images, the photometric and smoothness terms are those of
     the jittered network inputs (the online triplet itself is never jittered), not of the plain
@@ -400,8 +344,8 @@ def test_adaptation_losses_and_mixes_see_the_images_the_release_uses(monkeypatch
         return mixed_images(key, **kw)
 
     monkeypatch.setattr(adaptation, "mixed_images", recording)
-    net, tx = _FixedNet(), make_optimizer(1e-3)
-    state = _fixed_state(tx, ADAPT.trainable.modules())
+    net, tx = FixedNet(), make_optimizer(1e-3)
+    state = fixed_state(tx, ADAPT.trainable.modules())
     batch = make_batch(np.random.default_rng(9), valid=(1.0, 0.0))
     online, replay, source = _network_inputs(state, batch)
     step = jax.jit(functools.partial(adaptation.adapt_step, net=net, tx=tx, **STATIC))
@@ -435,7 +379,7 @@ def test_pretraining_rejects_a_non_finite_update_and_keeps_the_state():
     """The pretraining step's guard (one cond, as the adaptation step's): a NaN in the batch
     leaves parameters, EMA copy, batch statistics and moments as they were, and is counted; a
     clean batch then updates them."""
-    net, tx = _BatchStatNet(), make_optimizer(1e-3)
+    net, tx = BatchStatNet(), make_optimizer(1e-3)
     b = 2
     rng = np.random.default_rng(11)
     zeros = np.zeros((b, HS, WS), np.float32)
@@ -445,7 +389,7 @@ def test_pretraining_rejects_a_non_finite_update_and_keeps_the_state():
              "offset": np.zeros((b, HS, WS, 2), np.float32), "offset_weights": zeros}
     step = jax.jit(functools.partial(pretraining.pretrain_step, net=net, tx=tx,
                                      pretrain=PretrainConfig(flip=False), loss=LossesConfig()))
-    state = _fixed_state(tx, _BatchStatNet.STATS, batch_stat=True)
+    state = fixed_state(tx, BatchStatNet.STATS, batch_stat=True)
     state, _ = step(state, batch)
     before = jax.device_get(state)
     bad = dict(batch, k=np.full((b, 4), np.nan, np.float32))
@@ -466,7 +410,7 @@ def test_pretraining_rejects_a_non_finite_update_and_keeps_the_state():
 def test_pretraining_losses_compare_the_jittered_frames(jittered_targets):
     """The release trains depth on the jittered triplet the networks see; jittered_targets=false
     compares the plain frames (Monodepth2's convention)."""
-    net, tx = _FixedNet(), make_optimizer(1e-3)
+    net, tx = FixedNet(), make_optimizer(1e-3)
     b = 2
     rng = np.random.default_rng(10)
     zeros = np.zeros((b, HS, WS), np.float32)
@@ -476,7 +420,7 @@ def test_pretraining_losses_compare_the_jittered_frames(jittered_targets):
              "offset": np.zeros((b, HS, WS, 2), np.float32), "offset_weights": zeros}
     loss = LossesConfig(photometric=PhotometricConfig(jittered_targets=jittered_targets))
     pretrain = PretrainConfig(flip=False)
-    state = _fixed_state(tx, ("encoder", "pose_encoder", "depth_head", "pose_head",
+    state = fixed_state(tx, ("encoder", "pose_encoder", "depth_head", "pose_head",
                               "semantic_head", "instance_head"))
     _, terms = jax.jit(functools.partial(pretraining.pretrain_step, net=net, tx=tx, pretrain=pretrain,
                                          loss=loss))(state, batch)
@@ -524,8 +468,8 @@ _PARALLEL = textwrap.dedent("""
     assert jax.device_count() == 2, jax.devices()
     fixed = sys.argv[1] == "fixed"
     if fixed:  # the tests' stand-in network, with a batch statistic (tests/ is on sys.path)
-        from test_steps import _BatchStatNet, _fixed_state
-        net = _BatchStatNet()
+        from helpers import BatchStatNet, fixed_state
+        net = BatchStatNet()
     else:  # the test-only network: BatchNorm in every block, one block per stage
         net = CoDEPSNet(encoder_depth=TEST_DEPTH, pose_encoder_depth=TEST_DEPTH)
     h, w = 32, 64
@@ -546,7 +490,7 @@ _PARALLEL = textwrap.dedent("""
         # near-zero gradients into lr-sized differences and would hide real disagreement
         tx = optax.sgd(1e-3)
         if fixed:
-            state = _fixed_state(tx, _BatchStatNet.STATS, batch_stat=True)
+            state = fixed_state(tx, BatchStatNet.STATS, batch_stat=True)
         else:
             variables = net.init(jax.random.PRNGKey(0), (h, w))
             state = create_train_state(variables, tx=tx, trainable=tuple(variables["params"]),
@@ -591,7 +535,7 @@ def test_pretraining_two_host_devices_equals_one():
     assert np.isfinite(result["loss_1"])
     np.testing.assert_allclose(result["loss_1"], result["loss_2"], rtol=1e-5)
     # The update agrees up to reduction-order rounding, which BatchNorm's training-mode gradient
-    # amplifies at this tiny batch (measured 2.7e-3 relative); a missing gradient all-reduce or
+    # amplifies at this tiny batch (well inside the bound); a missing gradient all-reduce or
     # per-device BatchNorm statistics would differ by O(1).
     assert result["relative_update_diff"] <= 2e-2
 
@@ -639,7 +583,7 @@ def test_warm_start_step_is_the_papers_step_plus_the_supervised_terms():
     """Same state, batch and keys: the warm start's common terms are the paper's step's, its loss
     adds the weighted L1 of log depth and of the poses, computed here by the loss functions on the
     fixed net's depth and motion; the paper's step reads no true depth or motion."""
-    net, tx = _FixedNet(), make_optimizer(1e-3)
+    net, tx = FixedNet(), make_optimizer(1e-3)
     b = 2
     rng = np.random.default_rng(11)
     zeros = np.zeros((b, HS, WS), np.float32)
@@ -653,7 +597,7 @@ def test_warm_start_step_is_the_papers_step_plus_the_supervised_terms():
     truth["motion"][:, :, :3, 3] = rng.normal(scale=0.1, size=(b, 2, 3))
     pretrain = PretrainConfig(flip=False, loss_weights=PretrainWeights(depth_supervised=0.7,
                                                                        pose_supervised=0.3))
-    state = _fixed_state(tx, ("encoder", "pose_encoder", "depth_head", "pose_head",
+    state = fixed_state(tx, ("encoder", "pose_encoder", "depth_head", "pose_head",
                               "semantic_head", "instance_head"))
     bind = lambda fn: jax.jit(functools.partial(fn, net=net, tx=tx, pretrain=pretrain,
                                                 loss=LossesConfig()))

@@ -258,9 +258,17 @@ def test_bad_arguments_raise_user_error():
         synthetic.render_sequence("source", 3, (4, 4))
 
 
-def test_contact_sheet_shape(source_seq):
+def test_contact_sheet_lays_out_a_row_per_frame(source_seq):
+    """Rows: the frames asked for; columns: RGB, depth, semantics, instances; 2-pixel white gaps."""
     sheet = pictures.contact_sheet(source_seq, (0, 5))
     assert sheet.dtype == np.uint8 and sheet.shape == (2 * 64 + 2, 4 * 128 + 6, 3)
+    for row, t in enumerate((0, 5)):
+        tile = lambda col, top=row * 66: sheet[top:top + 64, col * 130:col * 130 + 128]
+        np.testing.assert_array_equal(tile(0), source_seq["rgb"][t])
+        np.testing.assert_array_equal(tile(1), pictures.colorize_depth(source_seq["depth"][t]))
+        np.testing.assert_array_equal(tile(2), pictures.colorize_semantic(source_seq["semantic"][t]))
+        np.testing.assert_array_equal(tile(3), pictures.colorize_instance(source_seq["instance"][t]))
+    assert np.all(sheet[64:66] == 255) and np.all(sheet[:, 128:130] == 255)
 
 
 def test_interpolated_style_ends_and_middle():

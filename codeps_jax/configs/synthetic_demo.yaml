@@ -2,8 +2,9 @@
 # and a target that differs from it in light: sun, sky, haze, tone curve and colour grading of the
 # KITTI-360-like target (`source+target.light`, same camera and streets as the source). The gap
 # that CoDEPS's histogram-matched mixing closes; with the target's camera as well, CoDEPS falls
-# behind "only source" on this world (experiments/configs/synthetic_kitti_32.yaml, docs/notes/synthetic_study.md).
-# Sized to finish on a 2-core CPU in minutes: ResNet-18, 32-pixel-high images, a short pretraining;
+# behind "only source" on this world (experiments/configs/synthetic_kitti_32.yaml,
+# docs/notes/synthetic_study.md).
+# Sized to finish on a laptop-class CPU: ResNet-18, 32-pixel-high images, a short pretraining;
 # the method's settings are the paper's, buffers scaled to the stream.
 #
 # Not in the paper: the pretraining is warm-started. Its first 500 steps also fit the synthetic

@@ -1,5 +1,5 @@
 # Tiny end-to-end config on the embedded synthetic world (ResNet-18, ~32x96 images, a few dozen
-# frames). `pretrain` takes about a minute on a 2-core CPU and `adapt` about as long; the
+# frames). `pretrain` and `adapt` are sized for the tests' CPU budget; the
 # end-to-end and fault-tolerance tests use it.
 method: codeps
 seed: 0

@@ -366,7 +366,7 @@ def supervised_depth_loss(pred: jax.Array, target: jax.Array, *, min_depth: floa
 
     An optional pretraining term for sources that carry true depth (the synthetic world): it gives
     a network from random weights metric depth in the few hundred steps a CPU demo can afford,
-    where the photometric loss alone needs thousands (docs/synthetic_study.md). The target is
+    where the photometric loss alone needs thousands (docs/notes/synthetic_study.md). The target is
     clipped to the network's range [min_depth, max_depth].
 
     Args:

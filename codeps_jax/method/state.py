@@ -105,9 +105,9 @@ def update_if(accepted: jax.Array, update, kept):
 
     The guard of a step's parameter, moment and statistics updates. Leafwise `where`s
     (`select_tree`) compute the same values, but as one more kernel per leaf after the `accepted`
-    reduction over every gradient: the adaptation step's update of its 118 trained leaves (ResNet-18 pose network
-    and heads, Adam, EMA), jitted alone on the 2-core CPU, compiles in 18.4 s and runs in 200 ms
-    that way, in 3.9 s and 70 ms as one cond (benchmarks/README.md).
+    reduction over every gradient: the adaptation step's update of its trained leaves (pose
+    network and heads, Adam, EMA) compiles and runs faster as one cond (measured at ResNet-101;
+    current numbers in benchmarks/README.md, "XLA:CPU flags", the `state.update_if` row).
 
     Args:
       accepted: bool [].

@@ -171,8 +171,8 @@ class CoDEPSNet:
         var 1).
 
         The draws run on the host (numpy's PCG64 seeded with the key's data), so that `init` costs
-        no XLA compilation: drawing ~300 parameters with jax.random compiles for tens of seconds
-        on CPU. The result is a deterministic function of `key`. Not traceable: use
+        no XLA compilation: drawing ~300 parameters with jax.random compiles a program per
+        parameter shape. The result is a deterministic function of `key`. Not traceable: use
         `abstract_variables` for shapes (e.g. under `jax.eval_shape`).
 
         Args:

@@ -1,9 +1,9 @@
 """Convolution lowering that avoids XLA:CPU's slow convolution kernels.
 
-XLA:CPU runs some convolutions far below its matrix-multiply speed: on the 2-core CI machine a
-3x3 512->512 convolution of 6 maps of 2x4 pixels takes 137 ms forward and 282 ms forward+backward,
-while the same product written as shifted slices and one matmul takes 6 ms and 12 ms; ResNet
-weight gradients are 1.3-3x slower than the matmul form at most stage sizes. `conv_general_dilated`
+XLA:CPU runs some convolutions far below its matrix-multiply speed (small feature maps with many
+channels, and the weight gradients at most ResNet stage sizes), where the same product written as
+shifted slices and one matmul runs at matmul speed (measured by benchmarks/conv_grads.py; current
+tables in benchmarks/README.md, "Convolution lowering on the CPU"). `conv_general_dilated`
 is a drop-in for `jax.lax.conv_general_dilated` (flax's `nn.Conv` takes it as its
 `conv_general_dilated` attribute, so parameters and checkpoints are unchanged): on the CPU backend
 it lowers NHWC/HWIO convolutions (any stride, padding and kernel dilation; dense or depthwise) to
@@ -34,38 +34,34 @@ from jax import lax
 IMPLEMENTATIONS = ("auto", "xla", "im2col")
 _IMPL: contextvars.ContextVar[str] = contextvars.ContextVar("codeps_jax_conv_impl", default="auto")
 
-# flax's NHWC / HWIO / NHWC dimension numbers for 2-D convolutions.
 # Where "auto" uses im2col for a dense k x k convolution (k > 1; 1x1 and depthwise convolutions
 # always take the slice path, which copies nothing): at least _MIN_COUT output channels — with
-# fewer, the k*k-times-larger im2col matrix makes it memory-bound (a 240->14 3x3 conv at 64x128
-# runs 3x slower) — and at most _MAX_PIXELS output pixels per image, where XLA:CPU's kernels fall
-# off (3x3 512->512 on 2x4 maps: 137 vs 6 ms). On large maps XLA's kernels are as fast and im2col
-# only costs memory and compile time (ResNet-101 adapt step at 192x704: 31.0 vs 30.6 s/frame,
-# peak RSS 11.0 vs 7.2 GB, compile 154 vs 111 s).
+# fewer, the k*k-times-larger im2col matrix makes it memory-bound and slower than XLA's kernel —
+# and at most _MAX_PIXELS output pixels per image, the small maps where XLA:CPU's kernels fall
+# off. On large maps XLA's kernels are as fast and im2col only costs memory and compile time.
+# Measured by benchmarks/conv_grads.py (single convolutions) and benchmarks/adapt_step.py --conv
+# (the whole step); current tables in benchmarks/README.md.
 _MIN_COUT = 64
 _MAX_PIXELS = 512
 # Where "auto" keeps XLA's forward kernel but computes the gradients as two matmuls (see
 # `_conv_matmul_grads`): stride-1, undilated k x k convolutions (k > 1) with at least _GRAD_MIN_CIN
-# inputs and at most _GRAD_MAX_COUT outputs. XLA:CPU's own backward of these takes 4-16x their
-# forward; the matmul form of input and weight gradient together is 1.3-2.7x faster than XLA's
-# (benchmarks/conv_grads.py: 240->14 on 4 maps of 256x512, 1.94 -> 1.50 s forward + backward;
-# 64->64 on 10 maps of 48x176, 0.93 -> 0.35 s). With fewer inputs or more outputs XLA's gradients
-# are as fast or faster (the same form forced: 16->16 on 5 maps of 192x704, 0.20 against 0.65 s;
-# 128->128 on 10 maps of 24x88, 0.19 against 0.25 s).
+# inputs and at most _GRAD_MAX_COUT outputs, where XLA:CPU's own backward takes several times its
+# forward and the matmul form of input and weight gradient is faster; with fewer inputs or more
+# outputs XLA's gradients are as fast or faster.
 # Also with at least _GRAD_MIN_IN_PER_OUT times as many inputs as outputs, however many outputs
-# (see `_matmul_grads_pay`): the decoders' 1280->256, 640->128 and 256->128 at the step's 192x704 /
-# 256x512 shapes run forward + backward 1.2-2.1x faster so (results/conv_grads_wide_cin_cpu.json);
-# square ones do not gain (128->128 above; the pose network's 256->256 on 12x44: none resolved).
+# (see `_matmul_grads_pay`: the decoders' 1280->256, 640->128 and 256->128); square ones do not
+# gain. Measured by benchmarks/conv_grads.py per convolution and benchmarks/step_parts.py
+# (--set NAME=INT) in the step; current tables in benchmarks/README.md.
 _GRAD_MIN_CIN = 64
 _GRAD_MAX_COUT = 64
 _GRAD_MIN_IN_PER_OUT = 2
 # Where "auto" keeps XLA's forward kernel and input gradient but computes the weight gradient as
 # one matmul of the input's columns (see `_conv_input_columns_grad`): strided, undilated k x k
-# convolutions whose columns are narrow, kh*kw*Cin <= _WGRAD_MAX_COLUMNS. XLA:CPU's weight gradient
-# of a ResNet stem (7x7, stride 2, 6->64, the pose network's, 10 images of 192x704) takes ~17x its
-# forward; the matmul form takes the whole forward + backward from 2.75 to 1.30 s
-# (benchmarks/conv_grads.py).
+# convolutions whose columns are narrow, kh*kw*Cin <= _WGRAD_MAX_COLUMNS (e.g. a ResNet stem, the
+# pose network's 7x7, stride 2, 6->64), whose weight gradient XLA:CPU computes many times slower
+# than its forward. Measured by benchmarks/conv_grads.py; current table in benchmarks/README.md.
 _WGRAD_MAX_COLUMNS = 576
+# flax's NHWC / HWIO / NHWC dimension numbers for 2-D convolutions.
 _NHWC = lax.ConvDimensionNumbers(lhs_spec=(0, 3, 1, 2), rhs_spec=(3, 2, 0, 1), out_spec=(0, 3, 1, 2))
 
 

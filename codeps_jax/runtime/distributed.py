@@ -58,9 +58,10 @@ def compiled_together(fn: Any, *args: Any, name: str, timeout_s: int) -> Any:
     multi-process run every process then waits at a barrier of jax's coordination service
     (`name`: the same on every process, once per run) until all have compiled.
 
-    Each process compiles on its own and as fast as its host allows (minutes at full size on a
-    CPU, a few seconds from a warm cache), while XLA:CPU's collectives (gloo) give a peer 30 s at
-    the first all-reduce; without the barrier a process more than 30 s behind fails the others.
+    Each process compiles on its own and as fast as its host allows (a cold compile at full size
+    can take far longer than a warm cache's load), while XLA:CPU's collectives (gloo) give a peer
+    30 s at the first all-reduce; without the barrier a process more than 30 s behind fails the
+    others.
     Raises UserError when not every process arrives within `timeout_s`.
     """
     compiled = fn.lower(*args).compile()

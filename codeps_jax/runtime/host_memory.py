@@ -1,18 +1,20 @@
 """How the process asks the C library for memory (Linux with glibc; elsewhere nothing happens).
 
-XLA:CPU allocates each call's temporaries (about 1.2 GB for the adaptation step at ResNet-101,
-96×352) and torch its tensors with `malloc`; glibc serves requests that large with a fresh
+XLA:CPU allocates each call's temporaries (the adaptation step's are far above glibc's mmap
+threshold) and torch its tensors with `malloc`; glibc serves requests that large with a fresh
 `mmap` and unmaps them on `free`, so every step faults its temporaries in again, 4 KiB page by
 4 KiB page. With the glibc tunable `glibc.malloc.hugetlb=1` (glibc >= 2.35) malloc marks its
-mappings for transparent huge pages: 2 MiB pages (a fresh 64 MiB block: ~550 faults instead
-of 16 384) and fewer TLB misses.
+mappings for transparent huge pages: 2 MiB pages (a fresh 64 MiB block: 32 of them plus the
+4 KiB pages of its unaligned ends instead of 16 384 pages; tests/test_host_memory.py checks the
+cut, benchmarks/adapt_step.py records `page_faults_per_frame`) and fewer TLB misses.
 A tunable is read once, when the process starts, so the command line re-executes itself with it
 (`reexec_with_huge_pages`); `CODEPS_JAX_HUGE_PAGES=0` turns that off. Nothing here changes a
 computed value.
 
 `trim` hands the memory that the compiler freed back to the system: glibc keeps it otherwise
-(about 3 GB after compiling the adaptation step at ResNet-101), and the step's own arrays come
-from fresh mappings on top of it (`compiled.Step` trims once its program is compiled).
+(a large part of the peak of a process that compiled the adaptation step; benchmarks/adapt_step.py
+records `rss_after_timing_gb`, current numbers in benchmarks/README.md), and the step's own
+arrays come from fresh mappings on top of it (`compiled.Step` trims once its program is compiled).
 """
 
 from __future__ import annotations

@@ -1,13 +1,14 @@
 """The update step's lowered program kept on disk: a warm start neither traces nor lowers it.
 
 XLA's persistent compilation cache keeps the compiled executable, keyed by the lowered program;
-to look it up jax must first trace and lower the step, ~15 s of Python at ResNet-101. This
-module keeps the lowered program itself (`jax.export`'s serialized StableHLO, ~1 MB) beside
+to look it up jax must first trace and lower the step, seconds of Python at ResNet-101. This
+module keeps the lowered program itself (`jax.export`'s serialized StableHLO) beside
 that cache, keyed by everything the trace reads: the package's source code, jax's and jaxlib's
 versions, the backend and the jax settings that change a trace, the convolution lowering in use,
 the caller's description of the step's static arguments (the configuration), and the arguments'
-tree, shapes and dtypes. A hit deserializes and lowers the stored program (under a second) and
-compiles it, which the compilation cache then answers.
+tree, shapes and dtypes. A hit deserializes and lowers the stored program (far cheaper than
+tracing it) and compiles it, which the compilation cache then answers. Measured by
+benchmarks/adapt_step.py --program-cache (`compile_s`); current numbers in benchmarks/README.md.
 """
 
 from __future__ import annotations

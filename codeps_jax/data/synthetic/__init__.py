@@ -5,7 +5,8 @@ them by a domain expression (`domain_style`: "source~target:0.25", "source+targe
 World frame: X right, Y down (the ground is the plane Y = 0, things stand at Y < 0), Z along the
 road. Camera frame: OpenCV (x right, y down, z forward); poses are camera-to-world 4x4 matrices.
 Rays of one frame share the camera centre, so each box is only tested against the pixels inside
-its projected screen rectangle; that keeps a frame at 128x256 near 10 ms on one core.
+its projected screen rectangle, so a frame costs in proportion to the boxes' screen area, not
+boxes x pixels (measured by benchmarks/render.py; current numbers in benchmarks/README.md).
 
 One ray per pixel by default; ``supersample`` averages S x S rays over each pixel's area
 (anti-aliasing; labels stay the centre ray's). Textures are solid noise and stripes keyed by
