@@ -279,3 +279,37 @@ def test_checkpoints_are_pruned_and_corrupt_ones_rejected(tmp_path):
         load_run(tmp_path / "frame_000002", {"w": jnp.zeros(2)})
     with pytest.raises(CheckpointError, match="not a checkpoint directory"):
         load_run(tmp_path / "elsewhere", {"w": jnp.zeros(2)})
+
+
+_SAVES_RSS = """
+import sys, tempfile
+from pathlib import Path
+import jax.numpy as jnp
+from codeps_jax.files import run_state
+from codeps_jax.runtime import host_memory
+if sys.argv[1] == "no-trim":
+    host_memory.trim = lambda: False
+def rss_mib():
+    for line in open("/proc/self/status"):
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+state = {f"w{i}": jnp.full((128, 1024), float(i)) for i in range(400)}  # 400 x 0.5 MiB
+with tempfile.TemporaryDirectory() as root:
+    before = rss_mib()
+    for k in range(1, 5):
+        run_state.save_run(Path(root), k, state, {"position": k}, keep=1)
+    print(rss_mib() - before)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc and glibc's malloc")
+def test_saves_hand_the_host_copy_of_the_state_back():
+    """A save copies the state to the host; once written, those pages go back to the system
+    (malloc_trim), where glibc would keep them: a long run's resident memory grew with every
+    save. Four saves of a 200 MiB state in many leaves leave the process's resident memory
+    almost where it was, and the same saves without the trim do not."""
+    grown = {mode: float(subprocess.run([sys.executable, "-c", _SAVES_RSS, mode], check=True,
+                                        capture_output=True, text=True).stdout.split()[-1])
+             for mode in ("trim", "no-trim")}
+    assert grown["trim"] < 50, grown  # MiB, of the 200 MiB copied four times
+    assert grown["no-trim"] > 100, grown  # what the trim is for (glibc keeps freed heap pages)

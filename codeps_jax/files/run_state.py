@@ -29,6 +29,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from codeps_jax.errors import CheckpointError
+from codeps_jax.runtime import host_memory
 
 log = logging.getLogger(__name__)
 _NAMES = ocp.step.standard_name_format(step_prefix="frame", step_format_fixed_length=6)
@@ -156,6 +157,9 @@ def save_run(root: Path, frame: int, train_state: Any, host_state: dict, *, keep
             f"could not save the checkpoint {final} ({e}); the previous checkpoint is kept") from e
     finally:
         mgr.close()
+        # the host copy of the state is freed: its pages go back to the system, where glibc
+        # would keep them (a long run's resident memory grew with every save; benchmarks/soak.py)
+        host_memory.trim()
     return final
 
 
