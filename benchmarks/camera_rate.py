@@ -13,6 +13,10 @@ reported separately.
   python benchmarks/camera_rate.py --encoder 101 --target-size 384,1408 --source-size 512,1024 \\
       --json benchmarks/results/camera_rate_paper.json                # the paper's sizes
   python benchmarks/camera_rate.py --encoder 18 --target-size 32,64 --source-size 32,64
+
+With --startup it measures the online loop's start instead (benchmarks/startup.py): seconds to
+the first prediction and to the first update and the resident memory of the start and of the
+steady state, cold and warm cache, synchronous and asynchronous.
 """
 
 from __future__ import annotations
@@ -34,7 +38,7 @@ from codeps_jax.data.sample import Sample
 from codeps_jax.method import adaptation
 from codeps_jax.online.batches import assemble_batch, make_target_buffer, source_spec
 from codeps_jax.online.buffers import SourceBuffer
-from codeps_jax.online.run import make_frame_predict
+from codeps_jax.method.prediction import make_frame_predict
 from codeps_jax.online.schedule import novelty
 
 
@@ -59,7 +63,14 @@ def main(argv=None):
     ap.add_argument("--iters", type=int, default=5, help="timed calls after warm-up (>= 3)")
     ap.add_argument("--buffer", type=int, default=300, help="target buffer size for the signal")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--startup", action="store_true", help="measure the start (startup.py)")
+    ap.add_argument("--fps", type=float, default=2.0, help="--startup: the camera's frame rate")
+    ap.add_argument("--startup-frames", default="6,300,80",
+                    help="--startup: frames of the synchronous starts, the asynchronous cold "
+                         "start and the asynchronous warm start")
     args = ap.parse_args(argv)
+    if args.startup:
+        return _startup(args)
     (ht, wt), (hs, ws) = args.target_size, args.source_size
     iters = max(3, args.iters)
     rng = np.random.default_rng(0)
@@ -70,7 +81,7 @@ def main(argv=None):
                       intrinsics=(0.39 * wt, 0.39 * wt, wt / 2, ht / 2), name=str(i))
 
     # prediction: what a frame without an update costs
-    predict = make_frame_predict(net, config)
+    predict = make_frame_predict(net, config.eval)
     online = frame(0)
     pred_first, pred_s, _ = _medians(lambda: jax.device_get(
         predict(state.ema_params, state.batch_stats, online.frames)), iters)
@@ -120,6 +131,23 @@ def main(argv=None):
         "peak_rss_gb": peak_rss_gb(),
     }
     print(json.dumps(result, indent=1), flush=True)
+    write_json(args.json, result)
+    return result
+
+
+def _startup(args) -> dict:
+    from startup import run_starts
+
+    sync, cold, warm = (int(v) for v in args.startup_frames.split(","))
+    frames = {("synchronous", "cold"): sync, ("synchronous", "warm"): sync,
+              ("asynchronous", "cold"): cold, ("asynchronous", "warm"): warm}
+    rows = run_starts(args.encoder, args.target_size, args.source_size, frames=frames,
+                      fps=args.fps)
+    result = {"target_size": list(args.target_size), "source_size": list(args.source_size),
+              "encoder": args.encoder, "fps": args.fps, "device": str(jax.devices()[0].device_kind),
+              "platform": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
+              "load_avg": os.getloadavg(), "jax": jax.__version__, "commit": commit(),
+              "starts": rows}
     write_json(args.json, result)
     return result
 

@@ -163,7 +163,6 @@ def _adapt(model, out, fakes, monkeypatch, *overrides, resume=False, clock=None)
     monkeypatch.setattr(online, "make_frame_predict", fakes.frame_predict)
     monkeypatch.setattr(online, "make_predict", fakes.predict)
     monkeypatch.setattr(online, "make_update_step", fakes.update_step)
-    monkeypatch.setattr(online, "feature_dim", lambda net, variables, hw: 512)
     monkeypatch.setattr(online, "save_model", lambda *a, **k: None)  # checks the real layout
     net, variables = model
     return online.adapt(_config(*overrides), net, variables, out, target=FakeStream(),
@@ -357,7 +356,6 @@ def _adapt_stream(model, out, fakes, monkeypatch, stream):
     monkeypatch.setattr(online, "make_frame_predict", fakes.frame_predict)
     monkeypatch.setattr(online, "make_predict", fakes.predict)
     monkeypatch.setattr(online, "make_update_step", fakes.update_step)
-    monkeypatch.setattr(online, "feature_dim", lambda net, variables, hw: 512)
     monkeypatch.setattr(online, "save_model", lambda *a, **k: None)
     net, variables = model
     return online.adapt(_config(), net, variables, out, target=stream, show_progress=False)
@@ -487,3 +485,41 @@ def test_asynchronous_start_then_sigterm_resumes(model, tmp_path, monkeypatch):
     m = _adapt(model, tmp_path, resumed, monkeypatch, *over, resume=True, clock=ManualClock())
     assert [f for f, _ in resumed.seen] == list(range(3, N_ADAPT))
     assert m["protocol_1"]["frames"] == N_ADAPT and m["updates"] >= 1
+
+
+@pytest.mark.parametrize("mode", ["synchronous", "asynchronous"])
+def test_the_train_state_is_built_after_the_update_step_compiled(model, tmp_path, monkeypatch,
+                                                                 mode):
+    """The start's memory: the train state (parameters, EMA copy, optimizer moments) is made
+    only once the update step has compiled, so that the compiler's working set is not on top of
+    it; the asynchronous start predicts its first frames with the pretrained weights meanwhile."""
+    events = []
+    fakes = Fakes(compile_until=3 if mode == "asynchronous" else None)
+    real_state = online.create_train_state
+
+    def create_train_state(*a, **k):  # the concrete state, not the shapes the compile reads
+        state = real_state(*a, **k)
+        if not isinstance(jax.tree.leaves(state)[0], jax.core.Tracer):
+            events.append("state")
+        return state
+
+    monkeypatch.setattr(online, "create_train_state", create_train_state)
+    compile_ahead = fakes.update_step
+
+    def update_step(*a, **k):
+        step = compile_ahead(*a, **k)
+        ahead = step.compile_ahead
+        step.compile_ahead = lambda *shapes: (ahead(*shapes), events.append("compiled"))
+        return step
+
+    fakes.update_step = update_step
+    predict = fakes.frame_predict
+    fakes.frame_predict = lambda net, config: (lambda *args: events.append("prediction")
+                                               or predict(net, config)(*args))
+    over = ("adapt.asynchronous=true", "adapt.fps=10") if mode == "asynchronous" else ()
+    m = _adapt(model, tmp_path, fakes, monkeypatch, *over, clock=ManualClock())
+    assert m["protocol_1"]["frames"] == N_ADAPT
+    assert events.count("state") == 1 and events.count("compiled") == 1
+    assert events.index("compiled") < events.index("state")
+    if mode == "asynchronous":  # frames 0-3 predicted (by the pretrained weights) before it
+        assert events[:4] == ["prediction"] * 4 and all(v == 0.0 for f, v in fakes.seen[:4])

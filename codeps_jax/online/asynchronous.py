@@ -141,6 +141,14 @@ class UpdateWorker:
             self._raise_error()
             return self.updates, self._state
 
+    def publish(self, state: Any) -> None:
+        """Replaces the published state: the next update starts from it (e.g. the full train
+        state, built once the update step has compiled, in place of the weights that the
+        predictions used meanwhile)."""
+        with self._cond:
+            self._raise_error()
+            self._state = state
+
     def idle(self) -> bool:
         """Nothing queued and no update running."""
         with self._cond:

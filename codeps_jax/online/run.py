@@ -45,6 +45,7 @@ from codeps_jax.method.adaptation import MixLabels, ema_pseudo_labels
 from codeps_jax.method.prediction import make_frame_predict
 from codeps_jax.method.state import TrainState, create_train_state, make_optimizer
 from codeps_jax.models.codeps import CoDEPSNet
+from codeps_jax.models.resnet import feature_channels
 from codeps_jax.online import asynchronous
 from codeps_jax.online.batches import Batching, MethodBatching, abstract_batch, build_source_buffer
 from codeps_jax.online.schedule import UpdateSchedule, novelty
@@ -220,19 +221,38 @@ class OnlineRun:
         self.deferred_compile: tuple | None = None
         if updates and compile_ahead:
             self._compile_first_step(variables, hw_s)
-        # the step donates its state: the state gets buffers of its own, so that the caller's
-        # `variables` outlive the run (the demo's ablations adapt the same model again)
-        self.state = self._fresh_state(jax.tree.map(jnp.copy, variables))
         self.initial = jax.tree.map(jnp.copy, variables)
-        self.source_buffer = self.target_buffer = self.schedule = None
+        self.source_buffer = self.target_buffer = self.schedule = self.state = None
+        self._deferred = (variables, source, hw_s)
+        self._building = threading.Lock()
+        if self.deferred_compile is None:
+            self.ensure_state()
         if updates:
-            if replay:
-                self.source_buffer = build_source_buffer(config, source, hw_s)
             hw = streams[0].hw
-            self.target_buffer = batching.make_target_buffer(
-                config, hw, int(feature_dim(net, variables, hw)))
+            self.target_buffer = batching.make_target_buffer(config, hw, feature_dim(net))
             self.schedule = UpdateSchedule(config.adapt.schedule)
         self.p1 = self._new_metrics()
+
+    def ensure_state(self) -> TrainState:
+        """The train state, and the source buffer, built now if they are not yet: at once in
+        the synchronous modes, after the update step's compile in an asynchronous start (whose
+        first predictions use the pretrained weights, `pretrained`), so that the compiler's
+        working set is not on top of them. Thread-safe."""
+        with self._building:
+            if self.state is None:
+                variables, source, hw_s = self._deferred
+                # the step donates its state: the state gets buffers of its own, so that the
+                # caller's `variables` outlive the run (the demo's ablations adapt the same model)
+                self.state = self._fresh_state(jax.tree.map(jnp.copy, variables))
+                if self.config.adapt.updates and self.config.adapt.batch.source_replay:
+                    self.source_buffer = build_source_buffer(self.config, source, hw_s)
+                self._deferred = None
+        return self.state
+
+    @property
+    def pretrained(self) -> "PretrainedWeights":
+        """The weights the run started from, as the predictions read a state."""
+        return PretrainedWeights(self.initial["params"], self.initial["batch_stats"])
 
     def _fresh_state(self, variables: dict) -> TrainState:
         return fresh_state(self.config, self.tx, variables)
@@ -478,13 +498,17 @@ def make_update_step(net: CoDEPSNet, tx: optax.GradientTransformation, adapt: Ad
     return compiled.Step(fn, donate=donate, program=program)
 
 
-def feature_dim(net: CoDEPSNet, variables: dict, hw: tuple[int, int]) -> int:
-    """The size of the pooled encoder features (the target buffer's similarity vectors)."""
-    shapes = jax.eval_shape(lambda v, x: net.encode(v["params"]["encoder"],
-                                                    v["batch_stats"]["encoder"], x,
-                                                    train=False)[0], variables,
-                            jax.ShapeDtypeStruct((1, hw[0], hw[1], 3), jnp.float32))
-    return shapes[-1].shape[-1]
+class PretrainedWeights(NamedTuple):
+    """What a prediction reads of a train state: the (EMA) parameters and batch statistics."""
+
+    ema_params: dict
+    batch_stats: dict
+
+
+def feature_dim(net: CoDEPSNet) -> int:
+    """The size of the pooled encoder features (the target buffer's similarity vectors): the
+    channels of the encoder's last stage."""
+    return feature_channels(net.encoder_depth)[-1]
 
 
 # ---------------------------------------------------------------------- a stage, frame by frame
@@ -643,9 +667,9 @@ class _Asynchronous:
         self.lock = threading.Lock()
         self.compiling: threading.Thread | None = None
         self.ready = None if run.deferred_compile is None else threading.Event()
-        self.worker = asynchronous.UpdateWorker(self._update, run.state,
-                                                queue_size=run.config.adapt.queue_size,
-                                                ready=self.ready)
+        self.worker = asynchronous.UpdateWorker(
+            self._update, run.state if run.state is not None else run.pretrained,
+            queue_size=run.config.adapt.queue_size, ready=self.ready)
         self.arrivals = asynchronous.Arrivals(run.config.adapt.fps, clock)
         self.first, self.t0, self.done = run.position, time.perf_counter(), 0
         self.frames_before, self.updates_before = run.schedule.frames, run.schedule.updates
@@ -671,6 +695,7 @@ class _Asynchronous:
         log.info("compiling the update step beside the predictions")
         try:
             step.compile_ahead(*shapes)
+            self.worker.publish(self.run.ensure_state())  # the updates start from it
         except Exception:  # the worker's first update reports it; the main thread raises it
             log.exception("compiling the update step failed")
         else:
@@ -707,12 +732,17 @@ class _Asynchronous:
         if last:
             self.worker.stop()
         self._count()
-        return self.worker.published()[1]
+        return self._train_state(self.worker.published()[1])
+
+    def _train_state(self, published) -> TrainState:
+        """The published state, or the run's fresh one while only the pretrained weights are
+        published (the step still compiling)."""
+        return published if isinstance(published, TrainState) else self.run.ensure_state()
 
     def close(self) -> None:
         run = self.run
         self.worker.stop()
-        run.state = self.worker.published()[1]
+        run.state = self._train_state(self.worker.published()[1])
         self._count()
         run.timing["update_s"].extend(info["seconds"] for info in self.worker.infos)
         for n, info in enumerate(self.worker.infos):

@@ -1,0 +1,132 @@
+"""The online loop's start: seconds from the process's start to its first prediction and to its
+first update, with the resident memory of the start and of the steady state.
+
+Run through benchmarks/camera_rate.py --startup (each start is a fresh process; "cold" with an
+empty compilation cache, "warm" again with the cache the cold start filled):
+
+  python benchmarks/camera_rate.py --startup --encoder 101 --target-size 96,352 \\
+      --source-size 128,256 --json benchmarks/results/startup_cpu_r101.json
+  python benchmarks/camera_rate.py --startup --encoder 18 --target-size 32,64 --source-size 32,64 \\
+      --json benchmarks/results/startup_cpu_r18.json
+
+A start runs `online.adapt` on the embedded world's stream (untrained weights: the cost, not the
+accuracy, is measured; frames repeat a few rendered ones, arriving at `--fps`), in the synchronous
+mode (the first output is the first frame's update, which also predicts it) and in the
+asynchronous one (predictions from the first frames on, the update step compiling beside them).
+A thread samples VmRSS every 0.1 s: `start_peak_rss_gb` is the peak until the first update,
+`steady_rss_gb` the peak after it (the frames after the first update).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+T0 = time.perf_counter()  # the process's start, as near as Python gets to it
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class _Looped:
+    """A dataset that repeats the first frames of another up to `n` frames."""
+
+    def __init__(self, dataset, n: int):
+        self.dataset, self.n = dataset, n
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i: int):
+        if not 0 <= i < self.n:
+            raise IndexError(i)
+        return self.dataset[i % len(self.dataset)]
+
+
+def _rss_gb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024 ** 2
+    return float("nan")
+
+
+def child(spec: dict) -> dict:
+    """One start in this process (`spec`: encoder, sizes, mode, frames, fps, cache)."""
+    samples: list[tuple[float, float]] = []
+    done = threading.Event()
+
+    def sample() -> None:
+        while not done.wait(0.1):
+            samples.append((time.perf_counter() - T0, _rss_gb()))
+
+    threading.Thread(target=sample, daemon=True).start()
+    from codeps_jax.cli import enable_compilation_cache
+    from codeps_jax.config import load_config
+    from codeps_jax.data.feed import open_data
+    from codeps_jax.jobs.pretrain import build_net, initial_variables
+    from codeps_jax.online import run as online
+
+    enable_compilation_cache(Path(spec["cache"]))
+    (ht, wt), (hs, ws) = spec["target_size"], spec["source_size"]
+    config = load_config(ROOT / "configs" / "synthetic_demo.yaml", [
+        f"model.encoder_depth={spec['encoder']}", "model.pose_encoder_depth=18",
+        f"target.height={ht}", f"target.width={wt}", "target.num_frames=12",
+        f"source.height={hs}", f"source.width={ws}", "source.num_frames=8",
+        "replay_buffer.source_size=8", "source_val.kind=null",
+        "adapt.adapt_fraction=1.0", f"adapt.asynchronous={spec['asynchronous']}",
+        f"adapt.fps={spec['fps']}", "adapt.checkpoint_every=1000000", "adapt.log_every=1000000"])
+    config = dataclasses.replace(config, cache_dir=str(Path(spec["cache"]) / "data"))
+    target = _Looped(open_data(config.target, config.cache_dir), spec["frames"])
+    outputs: list[float] = []
+    net, variables = build_net(config), initial_variables(config)
+    started = time.perf_counter() - T0
+    with tempfile.TemporaryDirectory() as out:
+        online.adapt(config, net, variables, Path(out), target=target, show_progress=False,
+                     monitor=lambda frame: outputs.append(time.perf_counter() - T0))
+        timing = json.loads((Path(out) / "timing.json").read_text())
+    done.set()
+    if spec["asynchronous"]:
+        first_output = started + timing["first_prediction_s"]
+        first_update = started + timing["first_update_s"] if timing["first_update_s"] else None
+    else:
+        first_output = first_update = outputs[0]
+    before = [r for t, r in samples if first_update is None or t <= first_update]
+    after = [r for t, r in samples if first_update is not None and t > first_update]
+    return {"first_output_s": first_output, "first_update_s": first_update,
+            "adapt_called_s": started, "frames": spec["frames"],
+            "predicted_before_first_update": timing.get("predicted_before_first_update"),
+            "start_peak_rss_gb": max(before) if before else None,
+            "steady_rss_gb": max(after) if after else None,
+            "update_ms": timing["update_ms"], "prediction_ms": timing["prediction_ms"]}
+
+
+def run_starts(encoder: int, target_size, source_size, *, frames: dict, fps: float,
+               modes=("synchronous", "asynchronous")) -> list[dict]:
+    """Cold then warm starts of each mode, each in a fresh process with its own cache folder.
+    `frames`: {(mode, start): frames of the stream}; the asynchronous mode's stream must outlast
+    the update step's compile at `fps`."""
+    rows = []
+    for mode in modes:
+        with tempfile.TemporaryDirectory() as cache:
+            for start in ("cold", "warm"):
+                spec = {"encoder": encoder, "target_size": list(target_size),
+                        "source_size": list(source_size), "asynchronous": mode == "asynchronous",
+                        "frames": frames[mode, start], "fps": fps, "cache": cache}
+                proc = subprocess.run([sys.executable, __file__, json.dumps(spec)],
+                                      capture_output=True, text=True)
+                if proc.returncode:
+                    raise RuntimeError(f"{mode} {start} start failed:\n{proc.stderr[-3000:]}")
+                row = {"mode": mode, "start": start, **json.loads(proc.stdout.splitlines()[-1])}
+                print(json.dumps(row), flush=True)
+                rows.append(row)
+    return rows
+
+
+if __name__ == "__main__":
+    print(json.dumps(child(json.loads(sys.argv[1]))))
