@@ -307,73 +307,107 @@ class Config:
 
     def validate(self) -> "Config":
         """Checks values that the types alone do not (names the key in the error)."""
-        checks = [
-            ("model.encoder_depth", self.model.encoder_depth in (18, 34, 50, 101)),
-            ("model.pose_encoder_depth", self.model.pose_encoder_depth in (18, 34)),
-            ("adapt.mixing.mode", self.adapt.mixing.mode in ("cutmix", "classmix", "none")),
-            ("losses.photometric.downscale",
-             self.losses.photometric.downscale in ("bilinear", "area")),
-            ("eval.panoptic_ground_truth",
-             self.eval.panoptic_ground_truth in ("panopticapi", "release")),
-            ("adapt.mixing.confidence_threshold",
-             0.0 <= self.adapt.mixing.confidence_threshold <= 1.0),
-            ("replay_buffer.source_sampling", self.replay_buffer.source_sampling in ("rcs", "random")),
-            ("replay_buffer.target_sampling",
-             self.replay_buffer.target_sampling in ("diversity", "random")),
-            ("adapt.ema.alpha", 0.0 <= self.adapt.ema.alpha <= 1.0),
-            ("adapt.adapt_fraction", 0.0 < self.adapt.adapt_fraction <= 1.0),
-            ("adapt.batch.source_replay", self.adapt.batch.source_replay >= 0),
-            ("adapt.batch.target_replay", self.adapt.batch.target_replay >= 0),
-            ("adapt.unmatched_source_replay",
-             0 <= self.adapt.unmatched_source_replay <= self.adapt.batch.source_replay),
-            ("adapt.batch.mixed",
-             0 <= self.adapt.batch.mixed <= self.adapt.batch.source_replay),
-            ("losses.semantic_loss.top_k", 0.0 < self.losses.semantic_loss.top_k <= 1.0),
-            ("adapt.checkpoint_every", self.adapt.checkpoint_every >= 1),
-            ("adapt.schedule.kind",
-             self.adapt.schedule.kind in ("every_frame", "every", "budget", "adaptive")),
-            ("adapt.schedule.every", self.adapt.schedule.every >= 1),
-            ("adapt.schedule.budget", 0.0 < self.adapt.schedule.budget <= 1.0),
-            ("adapt.schedule.window", self.adapt.schedule.window >= 1),
-            ("adapt.schedule.max_credit", self.adapt.schedule.max_credit >= 1.0),
-            ("adapt.fps", self.adapt.fps is None or self.adapt.fps > 0),
-            ("adapt.queue_size", self.adapt.queue_size >= 1),
-            ("pretrain.batch_size", self.pretrain.batch_size >= 1),
-            ("pretrain.checkpoint_every", self.pretrain.checkpoint_every >= 0),
-            ("pretrain.loss_weights.depth_supervised",
-             self.pretrain.loss_weights.depth_supervised >= 0),
-            ("pretrain.loss_weights.pose_supervised",
-             self.pretrain.loss_weights.pose_supervised >= 0),
-            ("pretrain.supervised_steps",
-             self.pretrain.supervised_steps is None or self.pretrain.supervised_steps >= 0),
-            ("distributed.coordinator", self.distributed.coordinator is None
-             or _is_host_port(self.distributed.coordinator)),
-            ("distributed.num_processes",
-             self.distributed.num_processes is None or self.distributed.num_processes >= 1),
-            ("distributed.process_id", self.distributed.process_id is None
-             or 0 <= self.distributed.process_id < (self.distributed.num_processes or 1 << 30)),
-            ("distributed.initialization_timeout_s", self.distributed.initialization_timeout_s >= 1),
-            ("distributed.heartbeat_timeout_s", self.distributed.heartbeat_timeout_s >= 1),
-            ("replay_buffer.target_size", self.replay_buffer.target_size >= 1),
-            ("replay_buffer.source_size", self.replay_buffer.source_size >= 1),
-        ]
+        checks = (_variant_checks(self) + _adapt_checks(self) + _pretrain_checks(self)
+                  + _distributed_checks(self) + _buffer_size_checks(self))
         for key, ok in checks:
             if not ok:
                 raise ConfigError(f"config key {key!r} has an invalid value: {_get(self, key)!r}")
-        if (self.adapt.schedule.kind == "adaptive"
-                and self.replay_buffer.target_sampling != "diversity"):
-            raise ConfigError("config key 'adapt.schedule.kind' is 'adaptive', which scores "
-                              "frames by the target buffer's diversity features; it needs "
-                              "replay_buffer.target_sampling 'diversity', not "
-                              f"{self.replay_buffer.target_sampling!r}")
-        if self.adapt.asynchronous and self.adapt.schedule.kind != "every_frame":
-            raise ConfigError("config key 'adapt.schedule.kind' must be 'every_frame' with "
-                              "adapt.asynchronous: the worker updates on every frame it can take, "
-                              f"got {self.adapt.schedule.kind!r}")
-        for module in self.adapt.ema.modules:
-            if module not in TrainableConfig.__dataclass_fields__:
-                raise ConfigError(f"config key 'adapt.ema.modules' names unknown module {module!r}")
+        _check_combinations(self)
         return self
+
+
+# ----------------------------------------------------------------------------- value checks
+# Each returns (dotted key, whether its value is valid) pairs, in the order `validate` reports
+# the first invalid one.
+
+
+def _variant_checks(c: Config) -> list[tuple[str, bool]]:
+    """The architecture and the method's variants: names from fixed sets, fractions in [0, 1]."""
+    return [
+        ("model.encoder_depth", c.model.encoder_depth in (18, 34, 50, 101)),
+        ("model.pose_encoder_depth", c.model.pose_encoder_depth in (18, 34)),
+        ("adapt.mixing.mode", c.adapt.mixing.mode in ("cutmix", "classmix", "none")),
+        ("losses.photometric.downscale", c.losses.photometric.downscale in ("bilinear", "area")),
+        ("eval.panoptic_ground_truth", c.eval.panoptic_ground_truth in ("panopticapi", "release")),
+        ("adapt.mixing.confidence_threshold", 0.0 <= c.adapt.mixing.confidence_threshold <= 1.0),
+        ("replay_buffer.source_sampling", c.replay_buffer.source_sampling in ("rcs", "random")),
+        ("replay_buffer.target_sampling",
+         c.replay_buffer.target_sampling in ("diversity", "random")),
+        ("adapt.ema.alpha", 0.0 <= c.adapt.ema.alpha <= 1.0),
+    ]
+
+
+def _adapt_checks(c: Config) -> list[tuple[str, bool]]:
+    """The online adaptation: batch composition, loss, checkpoints, schedule, asynchronous feed."""
+    return [
+        ("adapt.adapt_fraction", 0.0 < c.adapt.adapt_fraction <= 1.0),
+        ("adapt.batch.source_replay", c.adapt.batch.source_replay >= 0),
+        ("adapt.batch.target_replay", c.adapt.batch.target_replay >= 0),
+        ("adapt.unmatched_source_replay",
+         0 <= c.adapt.unmatched_source_replay <= c.adapt.batch.source_replay),
+        ("adapt.batch.mixed", 0 <= c.adapt.batch.mixed <= c.adapt.batch.source_replay),
+        ("losses.semantic_loss.top_k", 0.0 < c.losses.semantic_loss.top_k <= 1.0),
+        ("adapt.checkpoint_every", c.adapt.checkpoint_every >= 1),
+        ("adapt.schedule.kind",
+         c.adapt.schedule.kind in ("every_frame", "every", "budget", "adaptive")),
+        ("adapt.schedule.every", c.adapt.schedule.every >= 1),
+        ("adapt.schedule.budget", 0.0 < c.adapt.schedule.budget <= 1.0),
+        ("adapt.schedule.window", c.adapt.schedule.window >= 1),
+        ("adapt.schedule.max_credit", c.adapt.schedule.max_credit >= 1.0),
+        ("adapt.fps", c.adapt.fps is None or c.adapt.fps > 0),
+        ("adapt.queue_size", c.adapt.queue_size >= 1),
+    ]
+
+
+def _pretrain_checks(c: Config) -> list[tuple[str, bool]]:
+    """The pretraining: batch size, checkpoint interval, the warm start's weights and steps."""
+    return [
+        ("pretrain.batch_size", c.pretrain.batch_size >= 1),
+        ("pretrain.checkpoint_every", c.pretrain.checkpoint_every >= 0),
+        ("pretrain.loss_weights.depth_supervised", c.pretrain.loss_weights.depth_supervised >= 0),
+        ("pretrain.loss_weights.pose_supervised", c.pretrain.loss_weights.pose_supervised >= 0),
+        ("pretrain.supervised_steps",
+         c.pretrain.supervised_steps is None or c.pretrain.supervised_steps >= 0),
+    ]
+
+
+def _distributed_checks(c: Config) -> list[tuple[str, bool]]:
+    """The multi-process layout: coordinator HOST:PORT, process count and id, timeouts."""
+    return [
+        ("distributed.coordinator", c.distributed.coordinator is None
+         or _is_host_port(c.distributed.coordinator)),
+        ("distributed.num_processes",
+         c.distributed.num_processes is None or c.distributed.num_processes >= 1),
+        ("distributed.process_id", c.distributed.process_id is None
+         or 0 <= c.distributed.process_id < (c.distributed.num_processes or 1 << 30)),
+        ("distributed.initialization_timeout_s", c.distributed.initialization_timeout_s >= 1),
+        ("distributed.heartbeat_timeout_s", c.distributed.heartbeat_timeout_s >= 1),
+    ]
+
+
+def _buffer_size_checks(c: Config) -> list[tuple[str, bool]]:
+    """The replay buffers' capacities (at least one sample each)."""
+    return [
+        ("replay_buffer.target_size", c.replay_buffer.target_size >= 1),
+        ("replay_buffer.source_size", c.replay_buffer.source_size >= 1),
+    ]
+
+
+def _check_combinations(c: Config) -> None:
+    """ConfigError for valid values that do not go together (names the key and the other one)."""
+    if (c.adapt.schedule.kind == "adaptive"
+            and c.replay_buffer.target_sampling != "diversity"):
+        raise ConfigError("config key 'adapt.schedule.kind' is 'adaptive', which scores "
+                          "frames by the target buffer's diversity features; it needs "
+                          "replay_buffer.target_sampling 'diversity', not "
+                          f"{c.replay_buffer.target_sampling!r}")
+    if c.adapt.asynchronous and c.adapt.schedule.kind != "every_frame":
+        raise ConfigError("config key 'adapt.schedule.kind' must be 'every_frame' with "
+                          "adapt.asynchronous: the worker updates on every frame it can take, "
+                          f"got {c.adapt.schedule.kind!r}")
+    for module in c.adapt.ema.modules:
+        if module not in TrainableConfig.__dataclass_fields__:
+            raise ConfigError(f"config key 'adapt.ema.modules' names unknown module {module!r}")
 
 
 def _is_host_port(address: str) -> bool:

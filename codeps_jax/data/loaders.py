@@ -505,6 +505,86 @@ _VIP_NAME = re.compile(r"^(?P<seq>\d{6})_(?P<frame>\d{6})_(?P<kind>leftImg8bit|g
 _REL_NAME = re.compile(r"^(?P<frame>\d{6})_(?P<kind>class|instance|(?P<focal>[0-9.eE+-]+))\.png$")
 
 
+def _semkitti_files(root: str, split: str, want: int | None) -> tuple[str, dict, dict]:
+    """(layout, files, calibration) of a SemKITTI-DVPS root: "vip" (`video_sequence/{split}`) or
+    "release" (`data_2d_raw`), `_vip_files` / `_release_files`; UserError when neither exists."""
+    vip = os.path.join(root, "video_sequence", split)
+    if os.path.isdir(vip):
+        return "vip", _vip_files(vip), {}
+    if os.path.isdir(os.path.join(root, "data_2d_raw")):
+        return ("release", *_release_files(root, split, want))
+    raise UserError(f"{root}: neither video_sequence/{split} (ViP-DeepLab layout) nor "
+                    "data_2d_raw (release layout) exists")
+
+
+def _vip_files(folder: str) -> dict[tuple[int, int], dict]:
+    """The ViP-DeepLab layout's files in `folder`: {(sequence, frame): {"image", "class",
+    "instance", "depth": path, "focal": the depth file's focal length}}, those that exist."""
+    entries: dict[tuple[int, int], dict] = {}
+    for name in sorted(os.listdir(folder)):
+        m = _VIP_NAME.match(name)
+        if m is None:
+            continue
+        key = (int(m["seq"]), int(m["frame"]))
+        kind = "depth" if m["focal"] else {"leftImg8bit": "image", "gtFine_class": "class",
+                                           "gtFine_instance": "instance"}[m["kind"]]
+        e = entries.setdefault(key, {})
+        e[kind] = os.path.join(folder, name)
+        if m["focal"]:
+            e["focal"] = float(m["focal"])
+    return entries
+
+
+def _release_files(root: str, split: str, want: int | None) -> tuple[dict, dict]:
+    """The release layout's files, as `_vip_files` gives them, and {sequence: (fx, fy, cx, cy)}
+    from the P2 of each sequence's calib.txt that exists. Split "val" is sequence 08, "train"
+    every other; with a sequence `want`ed, every sequence (the caller keeps `want`'s)."""
+    entries: dict[tuple[int, int], dict] = {}
+    calib: dict[int, tuple] = {}
+    for sdir in sorted(glob.glob(os.path.join(root, "data_2d_raw", "*"))):
+        seq_name = os.path.basename(sdir)
+        if not seq_name.isdigit():
+            continue
+        s = int(seq_name)
+        if (split == "val") != (s == 8) and want is None:
+            continue
+        _add_release_sequence(entries, root, sdir, s)
+        path = os.path.join(sdir, "calib.txt")
+        if os.path.exists(path):
+            p2 = _parse_calib(path, {"P2": 12}, required=("P2",))["P2"].reshape(3, 4)
+            calib[s] = (p2[0, 0], p2[1, 1], p2[0, 2], p2[1, 2])
+    return entries, calib
+
+
+def _add_release_sequence(entries: dict, root: str, sdir: str, s: int) -> None:
+    """Adds the images (`sdir/image_2`), labels (`data_2d_semantics`) and depth files
+    (`data_2d_depth`, the focal length in the name) of release-layout sequence `s` to `entries`."""
+    seq_name = os.path.basename(sdir)
+    for p in sorted(glob.glob(os.path.join(sdir, "image_2", "*.png"))):
+        stem = os.path.splitext(os.path.basename(p))[0]
+        if stem.isdigit():
+            entries.setdefault((s, int(stem)), {})["image"] = p
+    for folder in ("data_2d_semantics", "data_2d_depth"):
+        for p in glob.glob(os.path.join(root, folder, seq_name, "*.png")):
+            m = _REL_NAME.match(os.path.basename(p))
+            if m is None:
+                continue
+            e = entries.setdefault((s, int(m["frame"])), {})
+            if m["focal"]:
+                e["depth"], e["focal"] = p, float(m["focal"])
+            else:
+                e[m["kind"]] = p
+
+
+def _inner_frames(keys: list[tuple[int, int]]) -> list[tuple[int, int]]:
+    """The (sequence, frame) `keys` (sorted) inside their sequence: all but each sequence's first
+    and last frame, which have no neighbour on one side."""
+    seqs: dict[int, list[int]] = {}
+    for s, f in keys:
+        seqs.setdefault(s, []).append(f)
+    return [(s, f) for s, fs in seqs.items() for f in fs[1:-1]]
+
+
 class SemKittiDvpsDataset(_Labelled):
     """SemKITTI-DVPS triplets, from the ViP-DeepLab layout or the CoDEPS release's re-layout.
 
@@ -527,66 +607,17 @@ class SemKittiDvpsDataset(_Labelled):
         self._override = None if intrinsics is None else tuple(float(v) for v in intrinsics)
         _require_dir(root, "SemKITTI-DVPS root")
         want = None if sequence is None else int(sequence)
-        self._entries: dict[tuple[int, int], dict] = {}
-        self._calib: dict[int, tuple] = {}
-        vip = os.path.join(root, "video_sequence", split)
-        if os.path.isdir(vip):
-            self.layout = "vip"
-            for name in sorted(os.listdir(vip)):
-                m = _VIP_NAME.match(name)
-                if m is None:
-                    continue
-                key = (int(m["seq"]), int(m["frame"]))
-                kind = "depth" if m["focal"] else {"leftImg8bit": "image", "gtFine_class": "class",
-                                                   "gtFine_instance": "instance"}[m["kind"]]
-                e = self._entries.setdefault(key, {})
-                e[kind] = os.path.join(vip, name)
-                if m["focal"]:
-                    e["focal"] = float(m["focal"])
-        elif os.path.isdir(os.path.join(root, "data_2d_raw")):
-            self.layout = "release"
-            for sdir in sorted(glob.glob(os.path.join(root, "data_2d_raw", "*"))):
-                seq_name = os.path.basename(sdir)
-                if not seq_name.isdigit():
-                    continue
-                s = int(seq_name)
-                if (split == "val") != (s == 8) and want is None:
-                    continue
-                for p in sorted(glob.glob(os.path.join(sdir, "image_2", "*.png"))):
-                    stem = os.path.splitext(os.path.basename(p))[0]
-                    if stem.isdigit():
-                        self._entries.setdefault((s, int(stem)), {})["image"] = p
-                for folder in ("data_2d_semantics", "data_2d_depth"):
-                    for p in glob.glob(os.path.join(root, folder, seq_name, "*.png")):
-                        m = _REL_NAME.match(os.path.basename(p))
-                        if m is None:
-                            continue
-                        e = self._entries.setdefault((s, int(m["frame"])), {})
-                        if m["focal"]:
-                            e["depth"], e["focal"] = p, float(m["focal"])
-                        else:
-                            e[m["kind"]] = p
-                calib = os.path.join(sdir, "calib.txt")
-                if os.path.exists(calib):
-                    p2 = _parse_calib(calib, {"P2": 12}, required=("P2",))["P2"].reshape(3, 4)
-                    self._calib[s] = (p2[0, 0], p2[1, 1], p2[0, 2], p2[1, 2])
-        else:
-            raise UserError(f"{root}: neither video_sequence/{split} (ViP-DeepLab layout) nor "
-                            "data_2d_raw (release layout) exists")
+        self.layout, entries, self._calib = _semkitti_files(root, split, want)
         if want is not None:
-            self._entries = {k: v for k, v in self._entries.items() if k[0] == want}
-        self._entries = {k: v for k, v in self._entries.items() if "image" in v}
+            entries = {k: v for k, v in entries.items() if k[0] == want}
+        self._entries: dict[tuple[int, int], dict] = {
+            k: v for k, v in entries.items() if "image" in v}
         keys = sorted(self._entries)
         if not keys:
             raise UserError(f"{root}: no SemKITTI-DVPS images for split {split!r}"
                             + ("" if want is None else f", sequence {want:02d}"))
-        keyset = set(keys)
-        # Items: frames inside their sequence (the first and last frame have no neighbour).
-        seqs: dict[int, list[int]] = {}
-        for s, f in keys:
-            seqs.setdefault(s, []).append(f)
-        self._items = [(s, f) for s, fs in seqs.items() for f in fs[1:-1]]
-        self._keyset = keyset
+        self._items = _inner_frames(keys)
+        self._keyset = set(keys)
         self._files = [self._entries[k]["image"] for k in keys]
         if not self._items:
             raise UserError(f"{root}: no frame of split {split!r} has both neighbours")

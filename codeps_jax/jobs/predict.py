@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Iterator
+from collections.abc import Iterable, Iterator
+from typing import Any, NamedTuple
 
 import cv2
 import jax
@@ -88,29 +89,81 @@ def predict_files(checkpoint: Path, out: Path, *, image=None, folder=None, video
                   next_image=None, size=None, intrinsics=None) -> int:
     """Runs the model on the inputs and writes the outputs; returns the number of frames written."""
     net, variables = load_model(checkpoint)
-    params, stats = variables["params"], variables["batch_stats"]
-    run = jax.jit(lambda p, s, x: prediction.predict(net, p, s, x))
-    pose = jax.jit(lambda p, s, a, b: prediction.predict_pose(net, p, s, a, b))
+    predictor = _Predictor(net, variables)
+    stream, next_only = _inputs(image, folder, video, next_image)
+    written = 0
+    for frame, following in _with_successors(stream, size, next_only):
+        _save_outputs(out, frame, predictor(frame, following), intrinsics)
+        written += 1
+    return written
 
-    def prepare(rgb):
-        if size is not None:
-            rgb = resize_image(rgb, size)
-        return rgb, pad_to_multiple(rgb)
 
+def _inputs(image, folder, video, next_image) -> tuple[Iterable[tuple[str, Any]], int | None]:
+    """The frames to predict, as (stem, uint8 [H, W, 3] RGB or the BadFrameError that stands for
+    an unreadable one), and the index of the `next_image` frame appended to them (None without
+    one). An image or a folder is read up front (an unreadable single image or next image is a
+    UserError), a video frame by frame as the frames are taken."""
     items = list(_frames(image, folder, video)) if video is None else None
     stream = items if items is not None else _frames(image, folder, video)
     if image is not None and isinstance(items[0][1], BadFrameError):
         raise UserError(str(items[0][1]))
-    if next_image is not None:
-        nxt = read_rgb_or_user_error(Path(next_image))
-        items.append((Path(next_image).stem, nxt))
+    if next_image is None:
+        return stream, None
+    nxt = read_rgb_or_user_error(Path(next_image))
+    items.append((Path(next_image).stem, nxt))
+    return stream, len(items) - 1
 
-    written = 0
-    previous = None  # (stem, original rgb, padded) of the frame waiting for its successor
-    def finish(prev, following):
-        stem, rgb, padded = prev
+
+class _Frame(NamedTuple):
+    """An input frame as the model sees it."""
+
+    stem: str  # the output files' name
+    rgb: np.ndarray  # uint8 [H, W, 3], at the requested size when one is given
+    padded: np.ndarray  # uint8 [H', W', 3]: `rgb` edge-padded to multiples of 32
+
+
+def _prepare(stem: str, rgb: np.ndarray, size) -> _Frame:
+    """The frame `rgb` (uint8 [H, W, 3]) resized to `size` (H, W) when given, and padded."""
+    if size is not None:
+        rgb = resize_image(rgb, size)
+    return _Frame(stem, rgb, pad_to_multiple(rgb))
+
+
+def _with_successors(stream, size, next_only: int | None) -> Iterator[tuple[_Frame, _Frame | None]]:
+    """Each readable frame of `stream` (`_inputs`) with the frame that follows it, or None. An
+    unreadable frame is logged and skipped, and the frame before it has no successor; the frame
+    at index `next_only` is only a successor, never predicted itself."""
+    previous = None  # the frame waiting for its successor
+    for index, (stem, rgb) in enumerate(stream):
+        if isinstance(rgb, BadFrameError):
+            log.warning("skipping %s", rgb)
+            if previous is not None:
+                yield previous, None
+            previous = None
+            continue
+        current = _prepare(stem, rgb, size)
+        if previous is not None:
+            yield previous, current
+        previous = None if index == next_only else current
+    if previous is not None:
+        yield previous, None
+
+
+class _Predictor:
+    """The model's outputs for a frame, cropped back to its size: jitted prediction and, with the
+    next frame of the same size, the relative pose."""
+
+    def __init__(self, net, variables: dict):
+        self.params, self.stats = variables["params"], variables["batch_stats"]
+        self._run = jax.jit(lambda p, s, x: prediction.predict(net, p, s, x))
+        self._pose = jax.jit(lambda p, s, a, b: prediction.predict_pose(net, p, s, a, b))
+
+    def __call__(self, frame: _Frame, following: _Frame | None) -> dict[str, np.ndarray]:
+        """{depth, semantic_logits, semantic, center, offset, panoptic: [H, W, ...] of the frame,
+        pose_next when `following` is given and has the frame's padded size}."""
+        stem, rgb, padded = frame
         h, w = rgb.shape[:2]
-        out_ = jax.device_get(run(params, stats, padded[None]))
+        out_ = jax.device_get(self._run(self.params, self.stats, padded[None]))
         result = {
             "depth": out_["depth"][0, :h, :w].astype(np.float32),
             "semantic_logits": out_["semantic_logits"][0, :h, :w].astype(np.float32),
@@ -120,38 +173,25 @@ def predict_files(checkpoint: Path, out: Path, *, image=None, folder=None, video
             "panoptic": out_["panoptic"][0, :h, :w].astype(np.int32),
         }
         if following is not None:
-            if following[2].shape != padded.shape:
+            if following.padded.shape != padded.shape:
                 log.warning("%s: next frame has another size; no pose_next", stem)
             else:
-                result["pose_next"] = np.asarray(
-                    jax.device_get(pose(params, stats, padded[None], following[2][None]))[0],
+                result["pose_next"] = np.asarray(jax.device_get(
+                    self._pose(self.params, self.stats, padded[None], following.padded[None]))[0],
                     np.float32)
-        if intrinsics is not None:
-            result["intrinsics"] = np.asarray(intrinsics, np.float32)
-        np.savez_compressed(out / f"{stem}.npz", **result)
-        pictures.save_png(out / f"{stem}_depth.png", pictures.colorize_depth(result["depth"]))
-        pictures.save_png(out / f"{stem}_panoptic.png", pictures.panoptic_overlay(rgb, result["panoptic"]))
+        return result
 
-    last_index = (len(items) - 1) if items is not None else None
-    for index, (stem, rgb) in enumerate(stream):
-        if isinstance(rgb, BadFrameError):
-            log.warning("skipping %s", rgb)
-            if previous is not None:
-                finish(previous, None)
-                written += 1
-            previous = None
-            continue
-        rgb, padded = prepare(rgb)
-        current = (stem, rgb, padded)
-        if previous is not None:
-            finish(previous, current)
-            written += 1
-        is_next_only = next_image is not None and index == last_index
-        previous = None if is_next_only else current
-    if previous is not None:
-        finish(previous, None)
-        written += 1
-    return written
+
+def _save_outputs(out: Path, frame: _Frame, result: dict[str, np.ndarray], intrinsics) -> None:
+    """Writes `<stem>.npz` (`result`, plus the given intrinsics), the depth colour map and the
+    panoptic overlay of a frame."""
+    stem, rgb, _ = frame
+    if intrinsics is not None:
+        result["intrinsics"] = np.asarray(intrinsics, np.float32)
+    np.savez_compressed(out / f"{stem}.npz", **result)
+    pictures.save_png(out / f"{stem}_depth.png", pictures.colorize_depth(result["depth"]))
+    pictures.save_png(out / f"{stem}_panoptic.png",
+                      pictures.panoptic_overlay(rgb, result["panoptic"]))
 
 
 def read_rgb_or_user_error(path: Path) -> np.ndarray:

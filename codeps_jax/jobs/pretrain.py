@@ -7,8 +7,9 @@ import itertools
 import json
 import logging
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
@@ -160,18 +161,9 @@ def pretrain(config: Config, out_dir: Path, *, dataset: Any = None, variables: d
     hw = config.source.hw or dataset[0].hw
     check_size(hw, "source")
     net = build_net(config)
-    k_init, k_state = _keys(config)
-    if variables is None:
-        variables = net.init(k_init, hw)
-    else:
-        check_variables(net, variables, where="initial variables")
-    tx = make_optimizer(config.pretrain.lr)
-    state = create_train_state(variables, tx=tx, trainable=tuple(variables["params"]), key=k_state)
+    tx, state = _initial_state(net, config, hw, variables)
     main = distributed.is_main_process()
-    n_warm = warm_start_steps(config)
-    # (name, first step, end, is the warm start): each phase its own step and a fresh optimizer
-    phases = [p for p in (("warm start", 0, n_warm, True),
-                          ("pretrain", n_warm, config.pretrain.steps, False)) if p[2] > p[1]]
+    phases = _phases(config)
     ckpt_root = out_dir / "checkpoints"
     done, resumed, history, seconds, phase_done = 0, None, [], 0.0, None
     if resume:
@@ -180,55 +172,172 @@ def pretrain(config: Config, out_dir: Path, *, dataset: Any = None, variables: d
     # this process's rows of each global batch; the same indices as one process loads, when one
     local_bs = distributed.local_batch_size(config.pretrain.batch_size)
     stream_start, drawn = _stream_start(config, resumed)  # drawn: positions this process drew
-    indices = itertools.islice(distributed.source_positions(
-        np.random.default_rng(config.seed), len(dataset), local_bs, jax.process_index(),
-        jax.process_count(), start=stream_start), drawn, None)
-    every = config.pretrain.checkpoint_every
-    t0 = time.perf_counter()
+    feed = _Feed(dataset, hw, config, local_bs,
+                 _positions(config, len(dataset), local_bs, stream_start, drawn))
+    progress = _Progress(state, done, drawn, history)
+    checkpoints = _Checkpoints(ckpt_root, config, len(dataset), stream_start, seconds)
     bar = tqdm(total=config.pretrain.steps, initial=done, desc="pretrain", dynamic_ncols=True,
                disable=not (show_progress and main))
-    for name, start, end, warm_start in phases:
-        if done >= end:
-            continue
-        step = pretraining.make_pretrain_step(net, tx, config.pretrain, config.losses,
-                                        warm_start=warm_start)
-        if done == start or phase_done != name:  # a new phase (not one resumed mid-way)
-            state = state.replace(opt_state=tx.init(state.params))
-        state = step.place_state(state)
-        bar.set_description(name)
-        run = None
-        for it in range(done, end):
-            examples, skipped = _next_examples(indices, dataset, hw, config, local_bs, warm_start)
-            drawn += len(examples) + skipped
-            batch = step.shard_batch(stack(examples))
-            if run is None:  # the processes start the phase together, each having compiled
-                run = distributed.compiled_together(
-                    step.jitted, state, batch, name=f"{name} step",
-                    timeout_s=config.distributed.initialization_timeout_s)
-            state, terms = run(state, batch)
-            if it % config.pretrain.log_every == 0 or it == config.pretrain.steps - 1:
-                terms = {k: float(v) for k, v in jax.device_get(terms).items()}
-                history.append({"step": it, **terms})
-                bar.set_postfix(loss=f"{terms['loss']:.3f}", ce=f"{terms['ce']:.3f}",
-                                pe=f"{terms['photometric']:.3f}")
-            bar.update()
-            done = it + 1
-            if done == end or (every and done % every == 0):
-                host = {"config": _resume_key(config), "dataset_size": len(dataset),
-                        "step": done, "phase": name,
-                        "stream": {"start": stream_start, "consumed": _consumed(drawn)},
-                        "history": history, "seconds": seconds + time.perf_counter() - t0}
-                save_run(ckpt_root, done, state, host)  # every process: orbax synchronises
+    for phase in phases:
+        if progress.done < phase.end:
+            _run_phase(phase, progress, config=config, net=net, tx=tx, feed=feed,
+                       checkpoints=checkpoints, bar=bar, resumed_phase=phase_done)
     bar.close()
-    elapsed = seconds + time.perf_counter() - t0
+    variables = _write_results(out_dir, config, net, progress, checkpoints.elapsed(), main=main)
+    return net, variables
+
+
+class _Phase(NamedTuple):
+    """One phase of the pretraining: steps [start, end), each phase its own step and a fresh
+    optimizer state."""
+
+    name: str
+    start: int
+    end: int
+    warm_start: bool  # the warm start's supervised terms (else the paper's pretraining)
+
+
+def _phases(config: Config) -> list[_Phase]:
+    """The phases that have steps: the warm start (steps [0, n_warm)) then the pretraining."""
+    n_warm = warm_start_steps(config)
+    phases = (_Phase("warm start", 0, n_warm, True),
+              _Phase("pretrain", n_warm, config.pretrain.steps, False))
+    return [p for p in phases if p.end > p.start]
+
+
+def _initial_state(net: CoDEPSNet, config: Config, hw: tuple[int, int],
+                   variables: dict | None) -> tuple[Any, Any]:
+    """(optimizer, train state) that start the pretraining: from `variables` (checked against
+    the architecture) or, when None, the seeded random initialisation at the feed size `hw`."""
+    k_init, k_state = _keys(config)
+    if variables is None:
+        variables = net.init(k_init, hw)
+    else:
+        check_variables(net, variables, where="initial variables")
+    tx = make_optimizer(config.pretrain.lr)
+    state = create_train_state(variables, tx=tx, trainable=tuple(variables["params"]), key=k_state)
+    return tx, state
+
+
+def _positions(config: Config, size: int, local_bs: int, start: int, drawn: int) -> Iterator[int]:
+    """This process's dataset positions of the seeded stream over `size` items, from global
+    position `start`, the first `drawn` of them passed over (those a resumed run drew)."""
+    return itertools.islice(distributed.source_positions(
+        np.random.default_rng(config.seed), size, local_bs, jax.process_index(),
+        jax.process_count(), start=start), drawn, None)
+
+
+@dataclasses.dataclass
+class _Progress:
+    """Where the run stands: the train state, the steps done, the stream positions this process
+    drew (skipped frames included) and the losses of the logged steps (one dict each)."""
+
+    state: Any
+    done: int
+    drawn: int
+    history: list[dict]
+
+
+@dataclasses.dataclass(frozen=True)
+class _Feed:
+    """This process's part of the training stream: `local_bs` examples per step."""
+
+    dataset: Any
+    hw: tuple[int, int]
+    config: Config
+    local_bs: int
+    indices: Iterator[int]
+
+    def next_examples(self, warm_start: bool) -> tuple[list[dict], int]:
+        """(this step's examples, frames skipped as bad on the way): `_next_examples`."""
+        return _next_examples(self.indices, self.dataset, self.hw, self.config, self.local_bs,
+                              warm_start)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Checkpoints:
+    """The run's resumable checkpoints under `root` and its clock: `seconds` a resumed run had
+    taken before, counted on from when this is made."""
+
+    root: Path
+    config: Config
+    dataset_size: int
+    stream_start: int
+    seconds: float
+    t0: float = dataclasses.field(default_factory=time.perf_counter)
+
+    def elapsed(self) -> float:
+        """The run's seconds so far, a resumed run's earlier ones included."""
+        return self.seconds + time.perf_counter() - self.t0
+
+    def due(self, done: int, end: int) -> bool:
+        """Whether a checkpoint follows step `done`: at a phase's `end` and every
+        `pretrain.checkpoint_every` steps (0: at the ends only)."""
+        every = self.config.pretrain.checkpoint_every
+        return done == end or bool(every and done % every == 0)
+
+    def save(self, progress: _Progress, phase: str) -> None:
+        """Writes the train state and the host state `_restore` reads (every process: orbax
+        synchronises them; each process's drawn count is gathered)."""
+        host = {"config": _resume_key(self.config), "dataset_size": self.dataset_size,
+                "step": progress.done, "phase": phase,
+                "stream": {"start": self.stream_start, "consumed": _consumed(progress.drawn)},
+                "history": progress.history, "seconds": self.elapsed()}
+        save_run(self.root, progress.done, progress.state, host)
+
+
+def _run_phase(phase: _Phase, progress: _Progress, *, config: Config, net: CoDEPSNet, tx: Any,
+               feed: _Feed, checkpoints: _Checkpoints, bar: tqdm,
+               resumed_phase: str | None) -> None:
+    """Runs the steps of `phase` from `progress.done` to its end, updating `progress` and
+    checkpointing as due; a phase not resumed mid-way (`resumed_phase`: the checkpoint's) starts
+    from a fresh optimizer state."""
+    step = pretraining.make_pretrain_step(net, tx, config.pretrain, config.losses,
+                                          warm_start=phase.warm_start)
+    state = progress.state
+    if progress.done == phase.start or resumed_phase != phase.name:  # not one resumed mid-way
+        state = state.replace(opt_state=tx.init(state.params))
+    progress.state = step.place_state(state)
+    bar.set_description(phase.name)
+    run = None
+    for it in range(progress.done, phase.end):
+        examples, skipped = feed.next_examples(phase.warm_start)
+        progress.drawn += len(examples) + skipped
+        batch = step.shard_batch(stack(examples))
+        if run is None:  # the processes start the phase together, each having compiled
+            run = distributed.compiled_together(
+                step.jitted, progress.state, batch, name=f"{phase.name} step",
+                timeout_s=config.distributed.initialization_timeout_s)
+        progress.state, terms = run(progress.state, batch)
+        if it % config.pretrain.log_every == 0 or it == config.pretrain.steps - 1:
+            _log_terms(it, terms, progress.history, bar)
+        bar.update()
+        progress.done = it + 1
+        if checkpoints.due(progress.done, phase.end):
+            checkpoints.save(progress, phase.name)
+
+
+def _log_terms(it: int, terms: dict, history: list[dict], bar: tqdm) -> None:
+    """Appends step `it`'s loss terms (fetched to floats) to `history` and shows the main ones."""
+    terms = {k: float(v) for k, v in jax.device_get(terms).items()}
+    history.append({"step": it, **terms})
+    bar.set_postfix(loss=f"{terms['loss']:.3f}", ce=f"{terms['ce']:.3f}",
+                    pe=f"{terms['photometric']:.3f}")
+
+
+def _write_results(out_dir: Path, config: Config, net: CoDEPSNet, progress: _Progress,
+                   elapsed: float, *, main: bool) -> dict:
+    """Writes the model (every process: orbax synchronises them) and, on the main process,
+    `config.yaml` and `pretrain_log.json`; returns the final variables on the host."""
+    state = progress.state
     variables = jax.device_get({"params": state.params, "batch_stats": state.batch_stats})
-    save_model(out_dir, variables, architecture_of(net))  # every process: orbax synchronises them
+    save_model(out_dir, variables, architecture_of(net))
     if main:
         (out_dir / "config.yaml").write_text(dump_config(config))
         (out_dir / "pretrain_log.json").write_text(json.dumps(
             {"steps": config.pretrain.steps, "seconds": elapsed, "rejected": int(state.rejected),
-             "processes": jax.process_count(), "history": history}, indent=1))
-    return net, variables
+             "processes": jax.process_count(), "history": progress.history}, indent=1))
+    return variables
 
 
 def _restore(root: Path, state: Any, config: Config, size: int, phases: list) -> tuple:
