@@ -68,6 +68,7 @@ def main(argv=None):
     ap.add_argument("--startup-frames", default="6,300,80",
                     help="--startup: frames of the synchronous starts, the asynchronous cold "
                          "start and the asynchronous warm start")
+    ap.add_argument("--startup-modes", default="synchronous,asynchronous")
     args = ap.parse_args(argv)
     if args.startup:
         return _startup(args)
@@ -142,7 +143,7 @@ def _startup(args) -> dict:
     frames = {("synchronous", "cold"): sync, ("synchronous", "warm"): sync,
               ("asynchronous", "cold"): cold, ("asynchronous", "warm"): warm}
     rows = run_starts(args.encoder, args.target_size, args.source_size, frames=frames,
-                      fps=args.fps)
+                      fps=args.fps, modes=tuple(args.startup_modes.split(",")))
     result = {"target_size": list(args.target_size), "source_size": list(args.source_size),
               "encoder": args.encoder, "fps": args.fps, "device": str(jax.devices()[0].device_kind),
               "platform": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),

@@ -284,13 +284,18 @@ def test_asynchronous_sigterm_writes_checkpoint_and_metrics_then_resumes(model, 
 
 @pytest.mark.slow
 def test_asynchronous_cli_run_with_the_real_tiny_network(untrained_checkpoint, tmp_path):
-    """The real jitted predict and (non-donating) step on two threads, through the CLI."""
+    """The real jitted predict and (non-donating) step on two threads, through the CLI. With an
+    empty compilation cache the eight frames (2 s at 4 frames/s) end while the update step is
+    still compiling in its thread: the process waits for it and exits cleanly (a compiling thread
+    killed at shutdown aborted the process)."""
     out = tmp_path / "out"
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
     proc = subprocess.run(
         [sys.executable, "-m", "codeps_jax.cli", "adapt", "--config", str(TINY), "--set",
          f"cache_dir={tmp_path / 'cache'}", "--set", "source_val.kind=null", "--checkpoint",
          str(untrained_checkpoint), "--out", str(out), "--max-frames", "8", "--asynchronous",
-         "--fps", "4"], capture_output=True, text=True, timeout=1500)
+         "--fps", "4"], capture_output=True, text=True, timeout=1500,
+        env=dict(env, XDG_CACHE_HOME=str(tmp_path / "xdg")))  # an empty compilation cache
     assert proc.returncode == 0, proc.stderr[-4000:]
     m = json.loads((out / "metrics.json").read_text())
     timing = json.loads((out / "timing.json").read_text())

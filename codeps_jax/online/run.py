@@ -711,8 +711,10 @@ class _Asynchronous:
         out = run.predict(state, sample)
         run.timing.setdefault("first_prediction_s", time.perf_counter() - run.started)
         if run.deferred_compile is not None and self.compiling is None:
+            # not a daemon: a process whose stream ends before the compile does waits for it at
+            # exit (XLA aborts the process when a compiling thread is killed at shutdown)
             self.compiling = threading.Thread(target=self._compile_deferred,
-                                              name="compile-update-step", daemon=True)
+                                              name="compile-update-step")
             self.compiling.start()
         run.record(sample, i, out, lock=self.lock, updates=version)
         if not self.worker.offer(sample):
@@ -741,6 +743,9 @@ class _Asynchronous:
 
     def close(self) -> None:
         run = self.run
+        if self.compiling is not None and self.compiling.is_alive():
+            log.warning("the stream ended before the update step compiled: no update was made; "
+                        "the process ends once the compile has")
         self.worker.stop()
         run.state = self._train_state(self.worker.published()[1])
         self._count()
