@@ -14,7 +14,7 @@ accuracy, is measured; frames repeat a few rendered ones, arriving at `--fps`), 
 mode (the first output is the first frame's update, which also predicts it) and in the
 asynchronous one (predictions from the first frames on, the update step compiling beside them).
 A thread samples VmRSS every 0.1 s: `start_peak_rss_gb` is the peak until the first update,
-`steady_rss_gb` the peak after it (the frames after the first update).
+`steady_rss_gb` the peak from then to the last frame (the frames after the first update).
 """
 
 from __future__ import annotations
@@ -97,7 +97,8 @@ def child(spec: dict) -> dict:
     else:
         first_output = first_update = outputs[0]
     before = [r for t, r in samples if first_update is None or t <= first_update]
-    after = [r for t, r in samples if first_update is not None and t > first_update]
+    last_frame = outputs[-1] if outputs else float("inf")  # not the end's pictures and files
+    after = [r for t, r in samples if first_update is not None and first_update < t <= last_frame]
     return {"first_output_s": first_output, "first_update_s": first_update,
             "adapt_called_s": started, "frames": spec["frames"],
             "predicted_before_first_update": timing.get("predicted_before_first_update"),

@@ -50,7 +50,7 @@ from codeps_jax.online import asynchronous
 from codeps_jax.online.batches import Batching, MethodBatching, abstract_batch, build_source_buffer
 from codeps_jax.online.schedule import UpdateSchedule, novelty
 from codeps_jax.report import pictures, plots, tables
-from codeps_jax.runtime import compiled, program_cache
+from codeps_jax.runtime import compiled, host_memory, program_cache
 
 log = logging.getLogger("codeps_jax")
 
@@ -711,6 +711,7 @@ class _Asynchronous:
         out = run.predict(state, sample)
         run.timing.setdefault("first_prediction_s", time.perf_counter() - run.started)
         if run.deferred_compile is not None and self.compiling is None:
+            host_memory.trim()  # what the prediction's compile freed, before the step's compile
             # not a daemon: a process whose stream ends before the compile does waits for it at
             # exit (XLA aborts the process when a compiling thread is killed at shutdown)
             self.compiling = threading.Thread(target=self._compile_deferred,
