@@ -354,7 +354,7 @@ def _run(args):
         "iters": len(totals), "median_s": statistics.median(totals), "min_s": min(totals),
         "max_s": max(totals), "frames_per_s": 1.0 / statistics.median(totals),
         "compile_s": compile_s, "compile_ahead_s": ahead_s,
-        "program_loaded": getattr(step.__wrapped__, "loaded", None), "peak_rss_gb": peak_rss_gb(), "peak_device_gb": device_peak_gb(),
+        "program_loaded": step.loaded, "peak_rss_gb": peak_rss_gb(), "peak_device_gb": device_peak_gb(),
         "rss_after_timing_gb": current_rss_gb(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""), "page_faults_per_frame": faults,
         "program": "ours", "times_s": totals, "load_avg": list(os.getloadavg()),
