@@ -109,10 +109,11 @@ def test_the_rest_of_the_batch_is_the_methods_with_the_same_draws():
 
 @pytest.mark.slow
 def test_the_step_pastes_the_given_labels_in_place_of_the_pseudo_labels(adapt_step_tiny):
-    """On the real network: given the EMA model's own argmax of the online frame, the step is the
-    pseudo-label step; other labels steer the semantic head and leave the other losses and the
-    depth head alone. Empty target buffer, so both mixes cut from the (un-jittered) online frame.
-    (The batches with labels go through a jit of its own: the shared step must trace once only.)"""
+    """On the real network, with the experiment's `mix_labels` rule: given the EMA model's own
+    argmax of the online frame, the step is the pseudo-label step; other labels steer the
+    semantic head and leave the other losses and the depth head alone. Empty target buffer, so
+    both mixes cut from the (un-jittered) online frame. (The batches with labels go through a jit
+    of its own: the shared step must trace once only.)"""
     import functools
 
     import jax
@@ -122,7 +123,8 @@ def test_the_step_pastes_the_given_labels_in_place_of_the_pseudo_labels(adapt_st
 
     s = adapt_step_tiny
     net, fresh = s.net, s.fresh
-    step = jax.jit(functools.partial(adaptation.adapt_step, net=net, tx=s.tx, **s.static))
+    step = jax.jit(functools.partial(adaptation.adapt_step, net=net, tx=s.tx,
+                                     mix_labels=gtm.GroundTruthMixing.mix_labels, **s.static))
 
     batch = make_batch(np.random.default_rng(11), valid=(0.0, 0.0))
     state = fresh()
