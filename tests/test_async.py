@@ -317,7 +317,7 @@ def test_asynchronous_cli_killed_by_sigkill_resumes_from_its_last_checkpoint(unt
     args = [sys.executable, "-m", "codeps_jax.cli", "adapt", "--config", str(TINY), "--set",
             f"cache_dir={tmp_path / 'cache'}", "--set", "source_val.kind=null", "--set",
             "adapt.checkpoint_every=2", "--checkpoint", str(untrained_checkpoint), "--out",
-            str(out), "--max-frames", "10", "--asynchronous", "--fps", "2"]
+            str(out), "--max-frames", "20", "--asynchronous", "--fps", "2"]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     import time
     deadline = time.monotonic() + 1200
@@ -331,7 +331,7 @@ def test_asynchronous_cli_killed_by_sigkill_resumes_from_its_last_checkpoint(unt
     position = int(kept.name.split("_")[-1])
     resumed = subprocess.run([*args, "--resume"], capture_output=True, text=True, timeout=1500)
     assert resumed.returncode == 0, resumed.stderr[-4000:]
-    n_adapt = round(0.7 * 10)
+    n_adapt = round(0.7 * 20)
     m = json.loads((out / "metrics.json").read_text())
     assert m["protocol_1"]["frames"] == n_adapt and "interrupted" not in m
     curve = [json.loads(line) for line in (out / "curve.jsonl").read_text().splitlines()]
@@ -459,7 +459,9 @@ def test_asynchronous_predicts_while_the_update_step_compiles(model, tmp_path, m
     """The asynchronous start: the first frames are predicted, scored and offered to the target
     buffer by the pretrained model while the update step compiles (here: until frame 4 has been
     predicted); every frame is predicted exactly once, in order; timing.json says when the first
-    prediction and the first update came and how many frames were predicted before it."""
+    prediction and the first update came and how many frames were predicted before it. The
+    scheduled save at frame 4 falls inside the compile: it is skipped, so that the train state
+    is built only after the compile, not for the save."""
     fakes = Fakes(compile_until=4)
     m = _adapt(model, tmp_path, fakes, monkeypatch, "adapt.asynchronous=true", "adapt.fps=10",
                clock=ManualClock())
@@ -472,7 +474,8 @@ def test_asynchronous_predicts_while_the_update_step_compiles(model, tmp_path, m
     assert m["protocol_1"]["frames"] == N_ADAPT
     timing = json.loads((tmp_path / "timing.json").read_text())
     assert timing["predicted_before_first_update"] >= 5
-    assert 0 < timing["first_prediction_s"] < timing["first_update_s"]
+    assert (0 < timing["first_prediction_s"] < timing["update_step_compiled_s"]
+            <= timing["state_built_s"] < timing["first_update_s"])
 
 
 def test_asynchronous_start_then_sigterm_resumes(model, tmp_path, monkeypatch):
@@ -526,5 +529,7 @@ def test_the_train_state_is_built_after_the_update_step_compiled(model, tmp_path
     assert m["protocol_1"]["frames"] == N_ADAPT
     assert events.count("state") == 1 and events.count("compiled") == 1
     assert events.index("compiled") < events.index("state")
+    timing = json.loads((tmp_path / "timing.json").read_text())
+    assert 0 < timing["update_step_compiled_s"] <= timing["state_built_s"]
     if mode == "asynchronous":  # frames 0-3 predicted (by the pretrained weights) before it
         assert events[:4] == ["prediction"] * 4 and all(v == 0.0 for f, v in fakes.seen[:4])

@@ -247,7 +247,12 @@ class OnlineRun:
                 if self.config.adapt.updates and self.config.adapt.batch.source_replay:
                     self.source_buffer = build_source_buffer(self.config, source, hw_s)
                 self._deferred = None
+                self.mark("state_built_s")
         return self.state
+
+    def mark(self, event: str) -> None:
+        """Records in `timing` the seconds from the run's start to `event`'s first occurrence."""
+        self.timing.setdefault(event, time.perf_counter() - self.started)
 
     @property
     def pretrained(self) -> "PretrainedWeights":
@@ -272,6 +277,7 @@ class OnlineRun:
         else:
             log.info("compiling the update step (%dx%d target, %dx%d source)", *hw, *hw_s)
             step.compile_ahead(*shapes)
+            self.mark("update_step_compiled_s")
 
     def stage_step(self, index: int) -> compiled.Step:
         """The update step of stage `index` (its own EMA alpha), built once; the state is not
@@ -432,7 +438,9 @@ class OnlineRun:
         compiles, left out and given as `*_first_ms`), their counts, and in the asynchronous mode
         how late the main thread took frames, how many the worker missed, and the start: seconds
         from the run's start to its first prediction and to its first update, and how many frames
-        were predicted before that update."""
+        were predicted before that update. Both modes: seconds from the run's start to the end of
+        the first stage's update-step compile and to the train state's (and source buffer's)
+        construction (None when this process did neither, e.g. a resumed run)."""
         t, adapt = self.timing, self.config.adapt
         first = lambda seconds: 1000.0 * seconds[0] if seconds else None
         out = {"method": self.method, "schedule": adapt.schedule.kind,
@@ -441,7 +449,9 @@ class OnlineRun:
                "prediction_first_ms": first(t["prediction_s"]),
                "predictions": len(t["prediction_s"]),
                "update_ms": _warm_median_ms(t["update_s"]), "update_first_ms": first(t["update_s"]),
-               "updates_timed": len(t["update_s"]), "device": str(jax.devices()[0].device_kind)}
+               "updates_timed": len(t["update_s"]), "device": str(jax.devices()[0].device_kind),
+               "update_step_compiled_s": t.get("update_step_compiled_s"),
+               "state_built_s": t.get("state_built_s")}
         if adapt.asynchronous:
             lags = t["lag_s"]
             out.update(lag_ms_median=_median_ms(lags),
@@ -567,7 +577,8 @@ def _frames(run: OnlineRun, driver: "_Synchronous | _Asynchronous", signals: _Ca
     """The stage's adapted frames from `run.position` on: each is awaited, read (a bad one is
     skipped) and handed to the driver; every `adapt.checkpoint_every` frames, at the stage's end
     and on a signal the run is checkpointed (one save per frame: a signal at a scheduled frame
-    reuses that checkpoint), and a signal then stops the run."""
+    reuses that checkpoint; an asynchronous start skips the scheduled saves while its update
+    step compiles), and a signal then stops the run."""
     n_adapt, every = run.stream.adapt_frames, run.config.adapt.checkpoint_every
     while run.position < n_adapt:
         i = run.position
@@ -581,7 +592,8 @@ def _frames(run: OnlineRun, driver: "_Synchronous | _Asynchronous", signals: _Ca
         stopping = signals.received is not None
         if run.position % every == 0 or run.position == n_adapt or stopping:
             state = driver.state_to_save(last=stopping or run.position == n_adapt)
-            run.checkpoint(tag, state=state, lock=driver.lock)
+            if state is not None:  # None: a scheduled save while the update step compiles
+                run.checkpoint(tag, state=state, lock=driver.lock)
         if run.monitor is not None:
             run.monitor(tag)
         if stopping:
@@ -686,7 +698,7 @@ class _Asynchronous:
         state, out = self.step(state, batch)
         out = jax.device_get({k: out[k] for k in ("loss", "accepted", "gated")})
         if "first_update_s" not in run.timing:
-            run.timing["first_update_s"] = time.perf_counter() - run.started
+            run.mark("first_update_s")
             run.timing["predicted_before_first_update"] = len(run.timing["prediction_s"])
         return state, dict(out, seconds=time.perf_counter() - t)
 
@@ -695,6 +707,7 @@ class _Asynchronous:
         log.info("compiling the update step beside the predictions")
         try:
             step.compile_ahead(*shapes)
+            self.run.mark("update_step_compiled_s")
             self.worker.publish(self.run.ensure_state())  # the updates start from it
         except Exception:  # the worker's first update reports it; the main thread raises it
             log.exception("compiling the update step failed")
@@ -709,7 +722,7 @@ class _Asynchronous:
         run = self.run
         version, state = self.worker.published()
         out = run.predict(state, sample)
-        run.timing.setdefault("first_prediction_s", time.perf_counter() - run.started)
+        run.mark("first_prediction_s")
         if run.deferred_compile is not None and self.compiling is None:
             host_memory.trim()  # what the prediction's compile freed, before the step's compile
             # not a daemon: a process whose stream ends before the compile does waits for it at
@@ -729,9 +742,14 @@ class _Asynchronous:
         self.run.schedule.frames = self.frames_before + self.done
         self.run.schedule.updates = self.updates_before + self.worker.published()[0]
 
-    def state_to_save(self, last: bool) -> TrainState:
+    def state_to_save(self, last: bool) -> TrainState | None:
         """The newest published state; at the end (or a signal) the running update finishes and
-        is published first."""
+        is published first. None for a scheduled save while the update step still compiles:
+        the train state is not built on top of the compile's working set for it (the next
+        scheduled save after the compile, or a signal's, writes the checkpoint)."""
+        if not last and self.run.state is None:
+            log.info("frame %d: no checkpoint while the update step compiles", self.run.position)
+            return None
         if last:
             self.worker.stop()
         self._count()
