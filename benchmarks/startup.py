@@ -14,7 +14,9 @@ accuracy, is measured; frames repeat a few rendered ones, arriving at `--fps`), 
 mode (the first output is the first frame's update, which also predicts it) and in the
 asynchronous one (predictions from the first frames on, the update step compiling beside them).
 A thread samples VmRSS every 0.1 s: `start_peak_rss_gb` is the peak until the first update,
-`steady_rss_gb` the peak from then to the last frame (the frames after the first update).
+`steady_rss_gb` the peak from then to the last frame (the frames after the first update);
+`phases` gives the peak of each part of the start (imports and weights, the prediction's compile,
+the update step's, the train state and source buffer, the first update, the steady state).
 """
 
 from __future__ import annotations
@@ -96,6 +98,8 @@ def child(spec: dict) -> dict:
         first_update = started + timing["first_update_s"] if timing["first_update_s"] else None
     else:
         first_output = first_update = outputs[0]
+    marks = {name: started + timing[name] for name in ("update_step_compiled_s", "state_built_s")
+             if timing.get(name) is not None}
     before = [r for t, r in samples if first_update is None or t <= first_update]
     last_frame = outputs[-1] if outputs else float("inf")  # not the end's pictures and files
     after = [r for t, r in samples if first_update is not None and first_update < t <= last_frame]
@@ -104,7 +108,33 @@ def child(spec: dict) -> dict:
             "predicted_before_first_update": timing.get("predicted_before_first_update"),
             "start_peak_rss_gb": max(before) if before else None,
             "steady_rss_gb": max(after) if after else None,
-            "update_ms": timing["update_ms"], "prediction_ms": timing["prediction_ms"]}
+            "update_ms": timing["update_ms"], "prediction_ms": timing["prediction_ms"],
+            "update_step_compiled_s": marks.get("update_step_compiled_s"),
+            "state_built_s": marks.get("state_built_s"),
+            "phases": _phases(samples, started, first_output if spec["asynchronous"] else None,
+                              marks, first_update, last_frame)}
+
+
+def _phases(samples: list, started: float, first_prediction: float | None, marks: dict,
+            first_update: float | None, last_frame: float) -> list[dict]:
+    """The start cut at its events (adapt() called, the first prediction of an asynchronous
+    start, the update step compiled, the train state built, the first update, the last frame),
+    with the peak and the last resident memory of each part: what holds the start's peak."""
+    events = [("imports, network, weights", started),
+              ("prediction compile", first_prediction),
+              ("update step compile" + (" beside predictions" if first_prediction else ""),
+               marks.get("update_step_compiled_s")),
+              ("train state and source buffer", marks.get("state_built_s")),
+              ("first update", first_update), ("steady", last_frame)]
+    events = [(name, t) for name, t in events if t is not None]
+    rows, begin = [], 0.0
+    for name, end in events:
+        rss = [r for t, r in samples if begin <= t <= end]
+        rows.append({"phase": name, "start_s": begin, "end_s": end,
+                     "peak_rss_gb": max(rss) if rss else None,
+                     "end_rss_gb": rss[-1] if rss else None})
+        begin = end
+    return rows
 
 
 def run_starts(encoder: int, target_size, source_size, *, frames: dict, fps: float,
