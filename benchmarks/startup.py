@@ -16,7 +16,8 @@ asynchronous one (predictions from the first frames on, the update step compilin
 A thread samples VmRSS every 0.1 s: `start_peak_rss_gb` is the peak until the first update,
 `steady_rss_gb` the peak from then to the last frame (the frames after the first update);
 `phases` gives the peak of each part of the start (imports and weights, the prediction's compile,
-the update step's, the train state and source buffer, the first update, the steady state).
+the update step's, the train state and source buffer, the first update, the steady state),
+`rss_timeline` the resident memory once a second.
 """
 
 from __future__ import annotations
@@ -112,7 +113,19 @@ def child(spec: dict) -> dict:
             "update_step_compiled_s": marks.get("update_step_compiled_s"),
             "state_built_s": marks.get("state_built_s"),
             "phases": _phases(samples, started, first_output if spec["asynchronous"] else None,
-                              marks, first_update, last_frame)}
+                              marks, first_update, last_frame),
+            "rss_timeline": _timeline(samples)}
+
+
+def _timeline(samples: list, every_s: float = 1.0) -> list[tuple[float, float]]:
+    """(seconds, resident GB) samples at most one per `every_s`, each the peak since the last."""
+    out: list[list[float]] = []
+    for t, r in samples:
+        if out and t - out[-1][0] < every_s:
+            out[-1][1] = max(out[-1][1], r)
+        else:
+            out.append([t, r])
+    return [(round(t, 1), round(r, 3)) for t, r in out]
 
 
 def _phases(samples: list, started: float, first_prediction: float | None, marks: dict,
