@@ -72,6 +72,7 @@ class Fakes:
         self.compile_until = compile_until
         self.compiled = threading.Event()
         self.compile_gate = threading.Event()
+        self.running = False  # an update is running
 
     def outputs(self, frame_t, v):
         level = float(np.mean(np.asarray(frame_t)))
@@ -104,15 +105,25 @@ class Fakes:
     def predict(self, net, config):
         return lambda params, stats, images: self.outputs(images[0], 0.0)
 
-    def update_step(self, net, tx, adapt, losses, post, *, donate=True, **_):
-        @jax.jit
-        def relabel(state):
+    def update_step(self, net, tx, adapt, losses, post, **_):
+        def new_state(state):
             v = (state.step + 1).astype(jnp.float32)
             full = lambda x: jnp.full_like(x, v)
             return state.replace(step=state.step + 1, ema_params=jax.tree.map(full, state.ema_params),
                                  batch_stats=jax.tree.map(full, state.batch_stats))
 
+        # donating as the real step does: a donated state read afterwards (by a prediction or a
+        # save in another thread) raises "Array has been deleted"
+        relabel = jax.jit(new_state, donate_argnums=0)
+
         def step(state, batch):
+            self.running = True
+            try:
+                return _step(state, batch)
+            finally:
+                self.running = False
+
+        def _step(state, batch):
             if not self.called:
                 self.called.append(_shapes((state, batch)))
             if self.block is not None and not self.stepped:
@@ -533,3 +544,32 @@ def test_the_train_state_is_built_after_the_update_step_compiled(model, tmp_path
     assert 0 < timing["update_step_compiled_s"] <= timing["state_built_s"]
     if mode == "asynchronous":  # frames 0-3 predicted (by the pretrained weights) before it
         assert events[:4] == ["prediction"] * 4 and all(v == 0.0 for f, v in fakes.seen[:4])
+
+
+def test_asynchronous_saves_wait_for_no_update_and_the_predictions_wait_for_no_save(
+        model, tmp_path, monkeypatch):
+    """The step donates its state, so a scheduled save must not read it while an update runs:
+    it pauses the worker and is written at the first frame after the running update; the
+    predictions go on meanwhile (the first update lasts until the last frame is predicted, so a
+    save that waited for it would hang the run), and they read a copy of the weights that no
+    update donates."""
+    fakes = Fakes()
+    saves = []
+    real_save = online.save_run
+
+    def save_run(root, tag, state, host, **kw):
+        saves.append((tag, fakes.running))
+        return real_save(root, tag, state, host, **kw)
+
+    monkeypatch.setattr(online, "save_run", save_run)
+    m = _adapt(model, tmp_path, fakes, monkeypatch, "adapt.asynchronous=true", "adapt.fps=10",
+               "adapt.checkpoint_every=2", clock=ManualClock())
+    assert [f for f, _ in fakes.seen] == list(range(N_ADAPT))
+    assert saves and not any(running for _, running in saves)
+    tags = [tag for tag, _ in saves]
+    assert tags == sorted(tags) and tags[-1] == N_ADAPT and len(tags) >= 2
+    assert m["updates"] >= 1
+    blocked = Fakes(block_first_update=True)
+    m = _adapt(model, tmp_path / "blocked", blocked, monkeypatch, "adapt.asynchronous=true",
+               "adapt.fps=10", "adapt.checkpoint_every=2", clock=ManualClock())
+    assert [f for f, _ in blocked.seen] == list(range(N_ADAPT))

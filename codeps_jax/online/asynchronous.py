@@ -3,7 +3,10 @@
 The online loop's main thread takes each frame when it arrives, predicts it with the newest
 published parameters and offers it to an `UpdateWorker`; the worker runs one update at a time on
 the newest frame it can take and publishes the new train state as one reference (an immutable
-pytree), so a reader never sees parameters of two different updates. Frames the worker cannot take
+pytree), so a reader never sees parameters of two different updates. The step may donate its
+state (its buffers become the next state's): the predictions then read what `show` made of each
+state (a copy of the weights they need), and a reader of the whole state pauses the worker
+between two updates (`pause`, `paused`, `resume`) so that no update takes it meanwhile. Frames the worker cannot take
 are still predicted (and offered to the target buffer by the loop); the main thread never waits
 for an update.
 
@@ -95,7 +98,8 @@ class UpdateWorker:
     `offer`, `published` or `stop` call. With `ready`, the worker takes no item before that
     event is set (e.g. its update step compiling in the background): items offered meanwhile
     displace each other as usual, so its first update is on the newest one, and `stop` does not
-    wait for it.
+    wait for it. `show(state)`, called in the worker after each update, gives what `shown`
+    returns (by default the state itself).
 
     Attributes:
       updates: updates done; infos: the `info` of each, in order; displaced: items dropped unseen.
@@ -103,11 +107,13 @@ class UpdateWorker:
 
     def __init__(self, update: Callable[[Any, Any], tuple[Any, Any]], state: Any, *,
                  queue_size: int = 1, name: str = "update-worker",
-                 ready: threading.Event | None = None):
+                 ready: threading.Event | None = None, show: Callable[[Any], Any] | None = None):
         if queue_size < 1:
             raise ValueError(f"queue_size must be >= 1, got {queue_size}")
         self._update = update
-        self._state = state
+        self._state = self._shown = state
+        self._show = show
+        self._held = False
         self._queue: collections.deque = collections.deque()
         self._queue_size = queue_size
         self._cond = threading.Condition()
@@ -140,6 +146,30 @@ class UpdateWorker:
         with self._cond:
             self._raise_error()
             return self.updates, self._state
+
+    def shown(self) -> tuple[int, Any]:
+        """(number of updates, what `show` made of the state after them): one consistent pair."""
+        with self._cond:
+            self._raise_error()
+            return self.updates, self._shown
+
+    def pause(self) -> None:
+        """Asks the worker to start no new update (the running one finishes); does not wait."""
+        with self._cond:
+            self._raise_error()
+            self._held = True
+
+    def paused(self) -> bool:
+        """Paused and no update running: the published state stays as it is until `resume`,
+        and may be read whole (e.g. saved) although the next update would donate it."""
+        with self._cond:
+            self._raise_error()
+            return self._held and not self._busy
+
+    def resume(self) -> None:
+        with self._cond:
+            self._held = False
+            self._cond.notify_all()
 
     def publish(self, state: Any) -> None:
         """Replaces the published state: the next update starts from it (e.g. the full train
@@ -179,7 +209,7 @@ class UpdateWorker:
                     return
         while True:
             with self._cond:
-                while not self._queue and not self._stopping:
+                while (not self._queue or self._held) and not self._stopping:
                     self._cond.wait()
                 if self._stopping:
                     self._queue.clear()
@@ -189,13 +219,16 @@ class UpdateWorker:
                 self._busy = True
             try:
                 state, info = self._update(state, item)
+                shown = state if self._show is None else self._show(state)
             except Exception as e:  # handed to the main thread, which raises it
                 with self._cond:
                     self._error, self._busy, self._stopping = e, False, True
+                    self._cond.notify_all()
                 return
             with self._cond:
-                self._state = state
+                self._state, self._shown = state, shown
                 self.updates += 1
                 self.infos.append(info)
                 self._busy = False
+                self._cond.notify_all()
                 self._cond.notify_all()

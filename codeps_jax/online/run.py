@@ -255,9 +255,9 @@ class OnlineRun:
         self.timing.setdefault(event, time.perf_counter() - self.started)
 
     @property
-    def pretrained(self) -> "PretrainedWeights":
+    def pretrained(self) -> "PredictionWeights":
         """The weights the run started from, as the predictions read a state."""
-        return PretrainedWeights(self.initial["params"], self.initial["batch_stats"])
+        return PredictionWeights(self.initial["params"], self.initial["batch_stats"])
 
     def _fresh_state(self, variables: dict) -> TrainState:
         return fresh_state(self.config, self.tx, variables)
@@ -280,8 +280,7 @@ class OnlineRun:
             self.mark("update_step_compiled_s")
 
     def stage_step(self, index: int) -> compiled.Step:
-        """The update step of stage `index` (its own EMA alpha), built once; the state is not
-        donated in the asynchronous mode."""
+        """The update step of stage `index` (its own EMA alpha), built once."""
         if index not in self._steps:
             self._steps[index] = stage_update_step(
                 self.config, self.net, self.tx, self.stages[index],
@@ -308,7 +307,7 @@ class OnlineRun:
             self.skipped.append(str(e))
             return None
 
-    def predict(self, state: TrainState, sample: Sample) -> dict:
+    def predict(self, state: "TrainState | PredictionWeights", sample: Sample) -> dict:
         """The jitted prediction of the online frame by `state`'s EMA model (with the camera
         motion to the previous frame), on the host, timed."""
         t = time.perf_counter()
@@ -474,25 +473,23 @@ def fresh_state(config: Config, tx: optax.GradientTransformation, variables: dic
 def stage_update_step(config: Config, net: CoDEPSNet, tx: optax.GradientTransformation,
                       stage: StageConfig, *, program_folder: Path | None = None,
                       mix_labels: MixLabels = ema_pseudo_labels) -> compiled.Step:
-    """The update step of one stage (its own EMA alpha); the state is not donated in the
-    asynchronous mode."""
+    """The update step of one stage (its own EMA alpha), donating its state in every mode (the
+    asynchronous mode's predictions read a copy of the weights, `_prediction_weights`)."""
     stage_adapt = dataclasses.replace(
         config.adapt, ema=dataclasses.replace(config.adapt.ema, alpha=stage.ema_alpha))
     return make_update_step(net, tx, stage_adapt, config.losses, config.eval,
-                            donate=not config.adapt.asynchronous, program_folder=program_folder,
-                            mix_labels=mix_labels)
+                            program_folder=program_folder, mix_labels=mix_labels)
 
 
 def make_update_step(net: CoDEPSNet, tx: optax.GradientTransformation, adapt: AdaptConfig,
-                     losses: LossesConfig, post: EvalConfig, *, donate: bool = True,
+                     losses: LossesConfig, post: EvalConfig, *,
                      program_folder: Path | None = None,
                      mix_labels: MixLabels = ema_pseudo_labels) -> compiled.Step:
     """The adaptation step as the online run calls it (`compiled.Step`: compiled once, ahead of
-    its first call or by it). `donate=False` where another thread may still read the state it
-    replaces (the asynchronous mode's predictions): a donated state's buffers are gone. With a
-    `program_folder` the lowered step is kept there and a warm start does not trace it; `tx` must
-    then be `make_optimizer(adapt.lr)`, as everywhere here: the key names the configuration, not
-    `tx`."""
+    its first call or by it), donating the state it is called with (its buffers become the new
+    state's). With a `program_folder` the lowered step is kept there and a warm start does not
+    trace it; `tx` must then be `make_optimizer(adapt.lr)`, as everywhere here: the key names the
+    configuration, not `tx`."""
     if mix_labels is ema_pseudo_labels:
         fn = functools.partial(adaptation.adapt_step, net=net, tx=tx, adapt=adapt, loss=losses,
                                post=post)
@@ -504,15 +501,21 @@ def make_update_step(net: CoDEPSNet, tx: optax.GradientTransformation, adapt: Ad
         # what the trace reads besides the arguments and the code
         rule = f"{mix_labels.__module__}.{mix_labels.__qualname__}"
         program = (f"adapt_step net={net!r} adapt={adapt!r} losses={losses!r} eval={post!r} "
-                   f"donate={donate} mix_labels={rule}", Path(program_folder))
-    return compiled.Step(fn, donate=donate, program=program)
+                   f"donate=True mix_labels={rule}", Path(program_folder))
+    return compiled.Step(fn, donate=True, program=program)
 
 
-class PretrainedWeights(NamedTuple):
+class PredictionWeights(NamedTuple):
     """What a prediction reads of a train state: the (EMA) parameters and batch statistics."""
 
     ema_params: dict
     batch_stats: dict
+
+
+def _prediction_weights(state: TrainState) -> PredictionWeights:
+    """A copy of what the predictions read of `state`, in buffers of its own: the next update
+    donates the state's (the asynchronous mode's worker shows this to the main thread)."""
+    return PredictionWeights(*jax.tree.map(jnp.copy, (state.ema_params, state.batch_stats)))
 
 
 def feature_dim(net: CoDEPSNet) -> int:
@@ -591,9 +594,7 @@ def _frames(run: OnlineRun, driver: "_Synchronous | _Asynchronous", signals: _Ca
         bar.update(1)
         stopping = signals.received is not None
         if run.position % every == 0 or run.position == n_adapt or stopping:
-            state = driver.state_to_save(last=stopping or run.position == n_adapt)
-            if state is not None:  # None: a scheduled save while the update step compiles
-                run.checkpoint(tag, state=state, lock=driver.lock)
+            driver.save(tag, last=stopping or run.position == n_adapt)
         if run.monitor is not None:
             run.monitor(tag)
         if stopping:
@@ -658,8 +659,8 @@ class _Synchronous:
             log.warning("frame %d: non-finite loss or gradient, update rejected", i)
         return out, True
 
-    def state_to_save(self, last: bool) -> TrainState:
-        return self.run.state
+    def save(self, tag: int, last: bool) -> None:
+        self.run.checkpoint(tag, state=self.run.state)
 
     def close(self) -> None:
         pass
@@ -681,9 +682,10 @@ class _Asynchronous:
         self.ready = None if run.deferred_compile is None else threading.Event()
         self.worker = asynchronous.UpdateWorker(
             self._update, run.state if run.state is not None else run.pretrained,
-            queue_size=run.config.adapt.queue_size, ready=self.ready)
+            queue_size=run.config.adapt.queue_size, ready=self.ready, show=_prediction_weights)
         self.arrivals = asynchronous.Arrivals(run.config.adapt.fps, clock)
         self.first, self.t0, self.done = run.position, time.perf_counter(), 0
+        self.save_pending = False
         self.frames_before, self.updates_before = run.schedule.frames, run.schedule.updates
         self.worker.start()
 
@@ -720,8 +722,8 @@ class _Asynchronous:
 
     def frame(self, sample: Sample, i: int) -> None:
         run = self.run
-        version, state = self.worker.published()
-        out = run.predict(state, sample)
+        version, weights = self.worker.shown()
+        out = run.predict(weights, sample)
         run.mark("first_prediction_s")
         if run.deferred_compile is not None and self.compiling is None:
             host_memory.trim()  # what the prediction's compile freed, before the step's compile
@@ -734,6 +736,7 @@ class _Asynchronous:
         if not self.worker.offer(sample):
             run.timing["displaced"] += 1
         self.done += 1
+        self._save_if_paused()
         if i % run.config.adapt.log_every == 0:
             fps = self.done / max(time.perf_counter() - self.t0, 1e-9)
             self.bar.set_postfix(fps=f"{fps:.2f}", updates=version, buf=len(run.target_buffer))
@@ -742,18 +745,40 @@ class _Asynchronous:
         self.run.schedule.frames = self.frames_before + self.done
         self.run.schedule.updates = self.updates_before + self.worker.published()[0]
 
-    def state_to_save(self, last: bool) -> TrainState | None:
-        """The newest published state; at the end (or a signal) the running update finishes and
-        is published first. None for a scheduled save while the update step still compiles:
-        the train state is not built on top of the compile's working set for it (the next
-        scheduled save after the compile, or a signal's, writes the checkpoint)."""
-        if not last and self.run.state is None:
-            log.info("frame %d: no checkpoint while the update step compiles", self.run.position)
-            return None
+    def save(self, tag: int, last: bool) -> None:
+        """Checkpoints the newest published state. At the end (or a signal): once the running
+        update has finished and the worker stopped. A scheduled save pauses the worker and is
+        written at the first frame at which no update runs (`_save_if_paused`; the next update
+        donates the state, and the predictions do not wait for the running one); one while the
+        update step still compiles is skipped, so that the train state is not built on top of
+        the compile's working set for it (the next scheduled save, or a signal's, is written)."""
+        run = self.run
         if last:
             self.worker.stop()
-        self._count()
-        return self._train_state(self.worker.published()[1])
+            self.save_pending = False
+            self._count()
+            run.checkpoint(tag, state=self._train_state(self.worker.published()[1]),
+                           lock=self.lock)
+        elif run.state is None:
+            log.info("frame %d: no checkpoint while the update step compiles", run.position)
+        else:
+            self.save_pending = True
+            self.worker.pause()
+            self._save_if_paused()
+
+    def _save_if_paused(self) -> None:
+        """The pending scheduled save, as checkpoint of the frames consumed so far, once the
+        worker has paused between two updates; it resumes then."""
+        run = self.run
+        if not (self.save_pending and self.worker.paused()):
+            return
+        try:
+            self._count()
+            run.checkpoint(int(run.offsets[run.stage_index]) + run.position,
+                           state=self._train_state(self.worker.published()[1]), lock=self.lock)
+        finally:
+            self.save_pending = False
+            self.worker.resume()
 
     def _train_state(self, published) -> TrainState:
         """The published state, or the run's fresh one while only the pretrained weights are
