@@ -51,8 +51,10 @@ def main() -> dict:
     args = ap.parse_args()
     h, w = (int(v) for v in args.size.split(","))
     cache = Path(args.cache)
-    warm = (cache / "xla").exists()
+    warm = any((cache / "xla").glob("*"))
     enable_compilation_cache(cache)
+    # this folder even where JAX_COMPILATION_CACHE_DIR names another: cold means empty
+    jax.config.update("jax_compilation_cache_dir", str(cache / "xla"))
     config = load_config(ROOT / "configs" / "synthetic_demo.yaml", [
         f"model.encoder_depth={args.encoder}", "model.pose_encoder_depth=18",
         f"target.height={h}", f"target.width={w}"])

@@ -69,6 +69,8 @@ def child(spec: dict) -> dict:
             samples.append((time.perf_counter() - T0, _rss_gb()))
 
     threading.Thread(target=sample, daemon=True).start()
+    import jax
+
     from codeps_jax.cli import enable_compilation_cache
     from codeps_jax.config import load_config
     from codeps_jax.data.feed import open_data
@@ -76,6 +78,8 @@ def child(spec: dict) -> dict:
     from codeps_jax.online import run as online
 
     enable_compilation_cache(Path(spec["cache"]))
+    # this folder even where JAX_COMPILATION_CACHE_DIR names another: cold means empty
+    jax.config.update("jax_compilation_cache_dir", str(Path(spec["cache"]) / "xla"))
     (ht, wt), (hs, ws) = spec["target_size"], spec["source_size"]
     config = load_config(ROOT / "configs" / "synthetic_demo.yaml", [
         f"model.encoder_depth={spec['encoder']}", "model.pose_encoder_depth=18",

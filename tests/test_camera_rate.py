@@ -62,3 +62,47 @@ def test_study_writes_table_plot_and_results(tmp_path, untrained_checkpoint):
     table = (out / "table.md").read_text()
     assert "| every_2 | 50 % |" in table and "adaptive_50 − every_2" in table
     assert (out / "accuracy_vs_updates.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_first_prediction_parts_cold_then_warm(tmp_path):
+    """first_prediction_parts.py at ResNet-18, 32x64: two processes on one cache folder, the
+    first cold, the second warm; every part positive and the checkpoint start their sum."""
+    path, cache = tmp_path / "parts.json", tmp_path / "cache"
+    for _ in range(2):
+        _run([ROOT / "benchmarks" / "first_prediction_parts.py", "--encoder", "18", "--size",
+              "32,64", "--cache", cache, "--json", path], tmp_path, "first_prediction_parts.py")
+    rows = json.loads(path.read_text())
+    assert [r["cache"] for r in rows] == ["cold", "warm"]
+    parts = ("imports_s", "load_checkpoint_s", "trace_lower_s", "compile_s", "first_run_s")
+    for r in rows:
+        assert r["encoder"] == 18 and r["size"] == [32, 64]
+        assert all(math.isfinite(r[k]) and r[k] > 0 for k in (*parts, "init_weights_s",
+                                                             "import_jax_s"))
+        assert r["import_jax_s"] < r["imports_s"]
+        assert r["checkpoint_start_s"] == pytest.approx(sum(r[k] for k in parts))
+
+
+def test_the_start_is_cut_at_its_events():
+    """startup.py's phases: each part's peak and last resident memory between two events, the
+    events that did not happen left out; the timeline keeps each second's peak."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import startup
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    samples = [(t / 10, 1.0 + (t % 7) / 10) for t in range(200)]  # 0.0 .. 19.9 s
+    marks = {"update_step_compiled_s": 10.0, "state_built_s": 12.0}
+    rows = startup._phases(samples, 2.0, 5.0, marks, 15.0, 19.0)
+    assert [r["phase"] for r in rows] == [
+        "imports, network, weights", "prediction compile", "update step compile beside predictions",
+        "train state and source buffer", "first update", "steady"]
+    bounds = [0.0, 2.0, 5.0, 10.0, 12.0, 15.0, 19.0]
+    for r, begin, end in zip(rows, bounds, bounds[1:]):
+        inside = [m for t, m in samples if begin <= t <= end]
+        assert (r["start_s"], r["end_s"]) == (begin, end)
+        assert r["peak_rss_gb"] == max(inside) and r["end_rss_gb"] == inside[-1]
+    synchronous = startup._phases(samples, 2.0, None, marks, 15.0, 19.0)
+    assert [r["phase"] for r in synchronous][1] == "update step compile"
+    assert len(synchronous) == 5
+    timeline = startup._timeline(samples)
+    assert len(timeline) == 20 and timeline[0] == (0.0, max(m for t, m in samples if t < 1.0))
