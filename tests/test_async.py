@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import jax
@@ -552,22 +553,51 @@ def test_asynchronous_saves_wait_for_no_update_and_the_predictions_wait_for_no_s
     it pauses the worker and is written at the first frame after the running update; the
     predictions go on meanwhile (the first update lasts until the last frame is predicted, so a
     save that waited for it would hang the run), and they read a copy of the weights that no
-    update donates."""
-    fakes = Fakes()
-    saves = []
-    real_save = online.save_run
+    update donates. The threads are lined up by the fake predictions: frame 2 waits for the first
+    update (the state then exists: the save after frame 3 is not skipped as one inside the
+    compile), frame 5 for the worker to have paused."""
+    fakes, workers, saves = Fakes(), [], []
+    real_save, real_worker = online.save_run, online.asynchronous.UpdateWorker
 
     def save_run(root, tag, state, host, **kw):
         saves.append((tag, fakes.running))
         return real_save(root, tag, state, host, **kw)
 
+    def worker(*a, **k):
+        workers.append(real_worker(*a, **k))
+        return workers[-1]
+
+    def until(predicate):
+        deadline = time.monotonic() + 60
+        while not predicate():
+            assert time.monotonic() < deadline, "timed out"
+            time.sleep(0.001)
+
+    predict = fakes.frame_predict
+
+    def frame_predict(net, config):
+        inner = predict(net, config)
+
+        def lined_up(params, stats, triplet):
+            frame = int(round(float(np.mean(np.asarray(triplet[1]))) // 10))
+            if frame == 2:
+                until(lambda: fakes.stepped)
+            if frame == 5:
+                until(workers[0].paused)
+            return inner(params, stats, triplet)
+        return lined_up
+
+    fakes.frame_predict = frame_predict
     monkeypatch.setattr(online, "save_run", save_run)
+    monkeypatch.setattr(online.asynchronous, "UpdateWorker", worker)
     m = _adapt(model, tmp_path, fakes, monkeypatch, "adapt.asynchronous=true", "adapt.fps=10",
-               "adapt.checkpoint_every=2", clock=ManualClock())
+               "adapt.checkpoint_every=4", clock=ManualClock())
     assert [f for f, _ in fakes.seen] == list(range(N_ADAPT))
     assert saves and not any(running for _, running in saves)
     tags = [tag for tag, _ in saves]
-    assert tags == sorted(tags) and tags[-1] == N_ADAPT and len(tags) >= 2
+    # the save asked for after frame 3 (tag 4) is written after frame 4 or 5, when the worker is
+    # paused; then the one after frame 7 (tag 8), if the worker pauses in time, and the last
+    assert tags == sorted(tags) and tags[0] in (5, 6) and tags[-1] == N_ADAPT
     assert m["updates"] >= 1
     blocked = Fakes(block_first_update=True)
     m = _adapt(model, tmp_path / "blocked", blocked, monkeypatch, "adapt.asynchronous=true",
