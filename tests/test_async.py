@@ -127,16 +127,17 @@ class Fakes:
         def _step(state, batch):
             if not self.called:
                 self.called.append(_shapes((state, batch)))
+            v = float(state.step)  # the EMA model before this update
+            new = relabel(state)  # donates `state` at once, as the real step does when it starts
             if self.block is not None and not self.stepped:
                 assert self.block.wait(60)
             self.stepped.append(int(round(float(np.mean(batch["online"][1])) // 10)))
-            v = float(state.step)  # the EMA model before this update
             out = dict(self.outputs(batch["online"][1], v), loss=np.float32(0.5),
                        photometric=np.float32(0.1), ce_source=np.float32(0.0),
                        ce_mix=np.float32(0.0), accepted=np.bool_(True), gated=np.bool_(False))
             out = {k: v[0] if k in ("depth", "semantic", "panoptic", "features") else v
                    for k, v in out.items()}
-            return relabel(state), out
+            return new, out
 
         def compile_ahead(*shapes):
             if self.compile_until is not None:
@@ -287,7 +288,9 @@ def test_asynchronous_sigterm_writes_checkpoint_and_metrics_then_resumes(model, 
     partial = json.loads((tmp_path / "metrics.json").read_text())
     assert partial["interrupted"] and partial["position"] == 5
     assert partial["protocol_1"]["frames"] == 5
-    resumed = Fakes()
+    # the resumed run's first update (donating the restored state) lasts until its last frame
+    # is predicted: those predictions read a copy of the weights, not the donated state
+    resumed = Fakes(block_first_update=True)
     m = _adapt(model, tmp_path, resumed, monkeypatch, *over, resume=True, clock=ManualClock())
     assert [f for f, _ in resumed.seen] == list(range(5, N_ADAPT))
     assert m["protocol_1"]["frames"] == N_ADAPT and "interrupted" not in m
@@ -296,7 +299,7 @@ def test_asynchronous_sigterm_writes_checkpoint_and_metrics_then_resumes(model, 
 
 @pytest.mark.slow
 def test_asynchronous_cli_run_with_the_real_tiny_network(untrained_checkpoint, tmp_path):
-    """The real jitted predict and (non-donating) step on two threads, through the CLI. With an
+    """The real jitted predict and (donating) step on two threads, through the CLI. With an
     empty compilation cache the eight frames (2 s at 4 frames/s) end while the update step is
     still compiling in its thread: the process waits for it and exits cleanly (a compiling thread
     killed at shutdown aborted the process)."""
@@ -555,7 +558,7 @@ def test_asynchronous_saves_wait_for_no_update_and_the_predictions_wait_for_no_s
     save that waited for it would hang the run), and they read a copy of the weights that no
     update donates. The threads are lined up by the fake predictions: frame 2 waits for the first
     update (the state then exists: the save after frame 3 is not skipped as one inside the
-    compile), frame 5 for the worker to have paused."""
+    compile), frame 5 for that save or for the worker to have paused."""
     fakes, workers, saves = Fakes(), [], []
     real_save, real_worker = online.save_run, online.asynchronous.UpdateWorker
 
@@ -582,8 +585,8 @@ def test_asynchronous_saves_wait_for_no_update_and_the_predictions_wait_for_no_s
             frame = int(round(float(np.mean(np.asarray(triplet[1]))) // 10))
             if frame == 2:
                 until(lambda: fakes.stepped)
-            if frame == 5:
-                until(workers[0].paused)
+            if frame == 5:  # the save asked for after frame 3 is written, or can be now
+                until(lambda: saves or workers[0].paused())
             return inner(params, stats, triplet)
         return lined_up
 
@@ -595,9 +598,10 @@ def test_asynchronous_saves_wait_for_no_update_and_the_predictions_wait_for_no_s
     assert [f for f, _ in fakes.seen] == list(range(N_ADAPT))
     assert saves and not any(running for _, running in saves)
     tags = [tag for tag, _ in saves]
-    # the save asked for after frame 3 (tag 4) is written after frame 4 or 5, when the worker is
-    # paused; then the one after frame 7 (tag 8), if the worker pauses in time, and the last
-    assert tags == sorted(tags) and tags[0] in (5, 6) and tags[-1] == N_ADAPT
+    # the save asked for after frame 3 (tag 4) is written at once if no update runs, else after
+    # frame 4 or 5, once the worker has paused; then the one after frame 7 (tag 8) if the worker
+    # pauses in time, and the last
+    assert tags == sorted(tags) and tags[0] in (4, 5, 6) and tags[-1] == N_ADAPT
     assert m["updates"] >= 1
     blocked = Fakes(block_first_update=True)
     m = _adapt(model, tmp_path / "blocked", blocked, monkeypatch, "adapt.asynchronous=true",

@@ -5,6 +5,10 @@ donates)."""
 import threading
 import time
 
+import jax
+import jax.numpy as jnp
+import numpy as np
+
 from codeps_jax.online.asynchronous import UpdateWorker
 
 
@@ -29,7 +33,7 @@ def _until(predicate, timeout=30.0):
 
 def test_the_predictions_are_shown_what_show_made_of_each_state():
     worker = _worker(show=lambda state: ("shown", len(state)))
-    assert worker.shown() == (0, [])  # before any update: the initial state itself
+    assert worker.shown() == (0, ("shown", 0))  # what `show` made of the initial state
     worker.offer("a")
     _until(lambda: worker.published()[0] == 1)
     assert worker.shown() == (1, ("shown", 1)) and worker.published() == (1, ["a"])
@@ -62,3 +66,18 @@ def test_stop_ends_a_paused_worker():
     _until(worker.paused)
     worker.stop(timeout=30)
     assert worker.published() == (0, [])
+
+
+def test_the_initial_state_is_shown_through_show_and_outlives_a_donating_update():
+    """A step that donates its state deletes the initial state's buffers at the first update: the
+    main thread, predicting meanwhile, must hold what `show` made of it, not the state itself."""
+    donate = jax.jit(lambda s: s + 1.0, donate_argnums=0)
+    initial = jnp.zeros(3)
+    worker = UpdateWorker(lambda s, item: (donate(s), {}), initial, show=jnp.copy).start()
+    _, shown = worker.shown()
+    worker.offer("a")
+    _until(lambda: worker.published()[0] == 1)
+    assert initial.is_deleted() and not shown.is_deleted()
+    np.testing.assert_array_equal(shown, np.zeros(3))
+    np.testing.assert_array_equal(worker.shown()[1], np.ones(3))
+    worker.stop()

@@ -98,8 +98,8 @@ class UpdateWorker:
     `offer`, `published` or `stop` call. With `ready`, the worker takes no item before that
     event is set (e.g. its update step compiling in the background): items offered meanwhile
     displace each other as usual, so its first update is on the newest one, and `stop` does not
-    wait for it. `show(state)`, called in the worker after each update, gives what `shown`
-    returns (by default the state itself).
+    wait for it. `show(state)`, called on the initial state and in the worker after each update,
+    gives what `shown` returns (by default the state itself).
 
     Attributes:
       updates: updates done; infos: the `info` of each, in order; displaced: items dropped unseen.
@@ -111,7 +111,8 @@ class UpdateWorker:
         if queue_size < 1:
             raise ValueError(f"queue_size must be >= 1, got {queue_size}")
         self._update = update
-        self._state = self._shown = state
+        self._state = state
+        self._shown = state if show is None else show(state)
         self._show = show
         self._held = False
         self._queue: collections.deque = collections.deque()

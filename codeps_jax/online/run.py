@@ -512,9 +512,12 @@ class PredictionWeights(NamedTuple):
     batch_stats: dict
 
 
-def _prediction_weights(state: TrainState) -> PredictionWeights:
-    """A copy of what the predictions read of `state`, in buffers of its own: the next update
-    donates the state's (the asynchronous mode's worker shows this to the main thread)."""
+def _prediction_weights(state: "TrainState | PredictionWeights") -> PredictionWeights:
+    """A copy of what the predictions read of a train state, in buffers of its own: the next
+    update donates the state's (the asynchronous mode's worker shows this to the main thread).
+    The pretrained weights, which no update donates, are shown as they are."""
+    if isinstance(state, PredictionWeights):
+        return state
     return PredictionWeights(*jax.tree.map(jnp.copy, (state.ema_params, state.batch_stats)))
 
 
