@@ -6,9 +6,9 @@ the newest frame it can take and publishes the new train state as one reference 
 pytree), so a reader never sees parameters of two different updates. The step may donate its
 state (its buffers become the next state's): the predictions then read what `show` made of each
 state (a copy of the weights they need), and a reader of the whole state pauses the worker
-between two updates (`pause`, `paused`, `resume`) so that no update takes it meanwhile. Frames the worker cannot take
-are still predicted (and offered to the target buffer by the loop); the main thread never waits
-for an update.
+between two updates (`pause`, `paused`, `resume`) so that no update takes it meanwhile. Frames
+the worker cannot take are still predicted (and offered to the target buffer by the loop); the
+main thread never waits for an update.
 
 Time comes from an injectable clock (`RealClock`; tests use `ManualClock`), so the scheduling is
 tested without sleeping.
@@ -224,12 +224,10 @@ class UpdateWorker:
             except Exception as e:  # handed to the main thread, which raises it
                 with self._cond:
                     self._error, self._busy, self._stopping = e, False, True
-                    self._cond.notify_all()
                 return
             with self._cond:
                 self._state, self._shown = state, shown
                 self.updates += 1
                 self.infos.append(info)
                 self._busy = False
-                self._cond.notify_all()
                 self._cond.notify_all()
