@@ -307,9 +307,20 @@ def test_saves_hand_the_host_copy_of_the_state_back():
     """A save copies the state to the host; once written, those pages go back to the system
     (malloc_trim), where glibc would keep them: a long run's resident memory grew with every
     save. Four saves of a 200 MiB state in many leaves leave the process's resident memory
-    almost where it was, and the same saves without the trim do not."""
+    almost where it was, and the same saves without the trim do not.
+
+    Whether glibc keeps freed pages by itself depends on its dynamic thresholds (it returns the
+    top of the heap once more than its trim threshold lies free there, and that threshold moves
+    with the first large `free`), so the order in which the save's threads freed their copies
+    decided it: one CI run kept 20 MiB without the trim where this machine keeps 225 MiB. The
+    subprocesses pin both thresholds high (environment variables glibc reads at start), so that
+    malloc keeps what it frees, as the soak's long run saw it do, and the trim alone can hand it
+    back."""
+    env = {**os.environ, "MALLOC_TRIM_THRESHOLD_": str(16 << 30),
+           "MALLOC_MMAP_THRESHOLD_": str(32 << 20)}
     grown = {mode: float(subprocess.run([sys.executable, "-c", _SAVES_RSS, mode], check=True,
-                                        capture_output=True, text=True).stdout.split()[-1])
+                                        env=env, capture_output=True,
+                                        text=True).stdout.split()[-1])
              for mode in ("trim", "no-trim")}
     assert grown["trim"] < 50, grown  # MiB, of the 200 MiB copied four times
     assert grown["no-trim"] > 100, grown  # what the trim is for (glibc keeps freed heap pages)
