@@ -5,6 +5,8 @@ import json
 import math
 import os
 import struct
+import subprocess
+import sys
 
 import cv2
 import numpy as np
@@ -283,6 +285,30 @@ def test_tensorboard_logger_skips_nan(tmp_path):
     assert scalars == {"loss": (3, 1.5), "protocol_1/miou": (3, 50.0)}
     assert images == ["strip"]
     assert not any(math.isnan(v) for _, v in scalars.values())
+
+
+_LOG_WITHOUT_TORCH = """
+import sys
+from codeps_jax.report import plots
+logger = plots.TensorBoardLogger(sys.argv[1])
+logger.scalars(1, {"loss": 0.5})
+logger.close()
+imported = "torch" in sys.modules
+import torch  # still importable afterwards
+print(imported, torch.__name__)
+"""
+
+
+def test_tensorboard_logger_does_not_import_torch(tmp_path):
+    """tensorboardX imports PyTorch where it is installed; the logger's import leaves it out (a
+    run's start paid seconds and ~185 MB for it), and torch imports as usual afterwards."""
+    pytest.importorskip("torch")
+    proc = subprocess.run([sys.executable, "-c", _LOG_WITHOUT_TORCH, str(tmp_path / "tb")],
+                          capture_output=True, text=True, check=True)
+    assert proc.stdout.split() == ["False", "torch"], proc.stderr[-2000:]
+    (events,) = glob.glob(os.path.join(tmp_path, "tb", "events.out.tfevents.*"))
+    values = [(e.step, v.tag, v.simple_value) for e in _read_events(events) for v in e.summary.value]
+    assert values == [(1, "loss", 0.5)]
 
 
 def test_write_report(tmp_path):

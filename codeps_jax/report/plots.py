@@ -4,6 +4,7 @@ report of a run (metrics.json, table.md, curve.png, strips)."""
 from __future__ import annotations
 
 import os
+import sys
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -54,6 +55,23 @@ def plot_curve(curves: Mapping[str, Sequence[Mapping[str, Any]]], path: str | os
     fig.savefig(path, format="png")
 
 
+def _summary_writer_class() -> type:
+    """tensorboardX's SummaryWriter, imported here (only runs that log pay for it) and without
+    PyTorch: tensorboardX imports torch when it is installed (the `torch` extra) only to accept
+    its tensors, which this package never logs; that import cost an online run's start 2.4-3.9 s
+    and 185 MB of resident memory (ahead of the asynchronous mode's first prediction). A torch
+    that is already imported is left as it is."""
+    if "tensorboardX" in sys.modules or "torch" in sys.modules:
+        from tensorboardX import SummaryWriter
+        return SummaryWriter
+    sys.modules["torch"] = None  # `import torch` raises ImportError meanwhile
+    try:
+        from tensorboardX import SummaryWriter
+    finally:
+        del sys.modules["torch"]
+    return SummaryWriter
+
+
 class TensorBoardLogger:
     """A tensorboardX SummaryWriter that takes nested dicts and drops None / NaN / Inf values.
 
@@ -62,10 +80,8 @@ class TensorBoardLogger:
     """
 
     def __init__(self, log_dir: str | os.PathLike):
-        from tensorboardX import SummaryWriter  # imported here: only runs that log pay for it
-
         self.log_dir = os.fspath(log_dir)
-        self._writer = SummaryWriter(logdir=self.log_dir)
+        self._writer = _summary_writer_class()(logdir=self.log_dir)
 
     def scalars(self, step: int, values: Mapping[str, Any], prefix: str = "") -> None:
         """Logs every finite number of `values` at `step`; nested dicts become "outer/inner" tags."""
