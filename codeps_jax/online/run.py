@@ -221,7 +221,9 @@ class OnlineRun:
         self.deferred_compile: tuple | None = None
         if updates and compile_ahead:
             self._compile_first_step(variables, hw_s)
-        self.initial = jax.tree.map(jnp.copy, variables)
+        # not copied: nothing donates the caller's variables (the train state gets buffers of
+        # its own, `ensure_state`); a second copy of the weights held ~0.3 GB at ResNet-101
+        self.initial = jax.device_put(variables)
         self.source_buffer = self.target_buffer = self.schedule = self.state = None
         self._deferred = (variables, source, hw_s)
         self._building = threading.Lock()
