@@ -162,3 +162,47 @@ def test_the_folder_is_inside_the_compilation_cache_and_absent_without_it():
         assert program_cache.default_folder() is None
     finally:
         jax.config.update("jax_enable_compilation_cache", True)
+
+
+def test_a_stored_prediction_gives_the_jitted_predictions_values_without_tracing(tmp_path,
+                                                                                   caplog):
+    """`compiled.with_stored_program` on the online frame prediction of the test network: the
+    first start traces and stores it, the second loads it and does not trace; both return what
+    the plain jitted prediction returns, bit for bit (the same tree, dtypes and values)."""
+    from codeps_jax.config import EvalConfig
+    from codeps_jax.method.prediction import make_frame_predict
+    from codeps_jax.models.codeps import CoDEPSNet
+    from codeps_jax.models.resnet import TEST_DEPTH
+
+    net = CoDEPSNet(encoder_depth=TEST_DEPTH, pose_encoder_depth=TEST_DEPTH)
+    variables = net.init(jax.random.PRNGKey(0), (32, 64))
+    post = EvalConfig(top_k=16)
+    triplet = np.random.default_rng(0).integers(0, 256, (3, 32, 64, 3), dtype=np.uint8)
+    args = (variables["params"], variables["batch_stats"], triplet)
+    expected = jax.device_get(make_frame_predict(net, post)(*args))
+    for loaded in (False, True):
+        traces = []
+        jitted = make_frame_predict(net, post)
+
+        @jax.jit
+        def counted(*xs):
+            traces.append(1)  # runs once per trace
+            return jitted(*xs)
+
+        predict = compiled.with_stored_program(counted, f"frame_predict {net!r}", tmp_path,
+                                               name="prediction")
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="codeps_jax"):
+            out = jax.device_get(predict(*args))
+        _assert_same(out, expected)
+        assert predict.loaded is loaded and len(traces) == (0 if loaded else 1)
+        assert ("prediction loaded from" in caplog.text) is loaded, caplog.text
+    assert len(list(tmp_path.glob("*.jaxexport"))) == 1
+
+
+def test_without_a_folder_or_a_lowerable_function_the_function_runs_as_it_is(tmp_path):
+    jitted = jax.jit(lambda x: {"y": x + 1})
+    assert compiled.with_stored_program(jitted, "plus one", None, name="p") is jitted
+    stand_in = lambda x: {"y": x + 1}  # noqa: E731 (a test's fake prediction: no `lower`)
+    assert compiled.with_stored_program(stand_in, "plus one", tmp_path, name="p") is stand_in
+    assert not list(tmp_path.iterdir())

@@ -203,7 +203,10 @@ class OnlineRun:
         self.started = time.perf_counter() if started is None else started
         self.tx = make_optimizer(config.adapt.lr)
         self.predict_fn = make_predict(net, config)
-        self.frame_predict = make_frame_predict(net, config.eval)
+        # the asynchronous mode's first output waits for it: a warm start does not trace it
+        self.frame_predict = compiled.with_stored_program(
+            make_frame_predict(net, config.eval), f"frame_predict net={net!r} eval={config.eval!r}",
+            program_cache.default_folder(), name="prediction")
         self.n_frames = sum(s.frames for s in streams)
         self.offsets = np.cumsum([0] + [s.adapt_frames for s in streams])  # global frame tags
         self.timing: dict = {"prediction_s": [], "update_s": [], "lag_s": [], "displaced": 0}

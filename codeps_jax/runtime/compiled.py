@@ -5,7 +5,8 @@ it from the arguments' shapes (`jax.ShapeDtypeStruct` trees) before they exist, 
 compiler's working set is not on top of them, and then hands the memory the compiler freed back
 to the system (`host_memory.trim`); a first call that finds it not compiled does the same. With a
 `program` (a description of the step's static arguments and a folder) the lowered program is kept
-on disk (`program_cache.CachedStep`) and a warm start neither traces nor lowers it.
+on disk (`program_cache.CachedStep`) and a warm start neither traces nor lowers it;
+`with_stored_program` does the same for a function that returns no state (the online prediction).
 
 `DataParallelStep` is a step jitted over a 1-D device mesh ("data"): the batch sharded along its
 first axis, the state replicated, with the two placements its caller needs.
@@ -69,6 +70,19 @@ class Step:
         if not self.compiled:
             self.compile_ahead(state, batch)
         return self._jitted(state, batch)
+
+
+def with_stored_program(fn: Callable, description: str, folder: Path | None, *,
+                        name: str) -> Callable:
+    """A jitted `fn(*args) -> outputs` (plain containers) that keeps its lowered program in
+    `folder` under a key that `description` (its static arguments, as text) is part of, so that a
+    warm start neither traces nor lowers it (`program_cache.CachedStep`); `name` is the log's.
+    `fn` itself where there is no folder, in a multi-process run, or where `fn` cannot be lowered
+    (no `lower`: a test's stand-in)."""
+    if folder is None or jax.process_count() > 1 or not hasattr(fn, "lower"):
+        return fn
+    return program_cache.CachedStep(fn, description, folder, donate=False, returns_state=False,
+                                    name=name)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,4 +1,5 @@
-"""The update step's lowered program kept on disk: a warm start neither traces nor lowers it.
+"""Lowered programs kept on disk (the update step's, the online prediction's): a warm start
+neither traces nor lowers them.
 
 XLA's persistent compilation cache keeps the compiled executable, keyed by the lowered program;
 to look it up jax must first trace and lower the step, seconds of Python at ResNet-101. This
@@ -76,15 +77,21 @@ class CachedStep:
 
     Like a `jax.jit` function it has `.lower(*args)` and is called with the arguments; the new
     state has the input state's tree (the step's contract), the outputs are plain containers.
-    `donate`: the state's buffers are donated, as `fn`'s are.
+    `donate`: the state's buffers are donated, as `fn`'s are. With `returns_state=False` `fn` is
+    any `fn(*args) -> outputs` (plain containers; nothing donated), e.g. a prediction. `name`
+    says in the log which program was loaded.
 
     Attributes:
       loaded: whether the program came from the folder (False: exported now; None: not yet, or
         `fn` cannot be exported and runs itself).
     """
 
-    def __init__(self, fn: Callable, description: str, folder: Path | str, *, donate: bool):
+    def __init__(self, fn: Callable, description: str, folder: Path | str, *, donate: bool,
+                 returns_state: bool = True, name: str = "update step"):
+        if donate and not returns_state:
+            raise ValueError("only a step that returns its state can donate it")
         self.fn, self.description, self.folder, self.donate = fn, description, Path(folder), donate
+        self.returns_state, self.name = returns_state, name
         self.loaded: bool | None = None
         self._runs: dict[tuple, Callable] = {}
 
@@ -116,11 +123,13 @@ class CachedStep:
                         path, type(e).__name__, e)
             return None
         self.loaded = True
-        log.info("update step loaded from %s (not traced)", path)
+        log.info("%s loaded from %s (not traced)", self.name, path)
         return exported
 
     def _export(self, key: str, treedef, state_def, leaves):
         def flat(*xs):
+            if not self.returns_state:
+                return self.fn(*jax.tree.unflatten(treedef, xs))
             new_state, outputs = self.fn(*jax.tree.unflatten(treedef, xs))
             if jax.tree.structure(new_state) != state_def:
                 raise ValueError(f"{self.description}: the new state's tree differs from the "
@@ -143,8 +152,8 @@ class CachedStep:
             tmp.write_bytes(hashlib.sha256(blob).digest() + blob)  # checked on loading
             tmp.replace(path)  # whole or absent, for a process reading it meanwhile
         except (OSError, ValueError) as e:
-            log.warning("could not store the update step's program in %s (%s): the next start "
-                        "traces it again", path, e)
+            log.warning("could not store the %s's program in %s (%s): the next start traces it "
+                        "again", self.name, path, e)
         return exported
 
     def lower(self, *args):
@@ -165,6 +174,9 @@ class CachedStep:
         # program's call compiles once per placement (uncommitted, committed), where a jitted
         # function compiles once
         device = _default_device()
-        state_leaves, outputs = run(*[x if isinstance(x, jax.Array) and x.committed
-                                      else jax.device_put(x, device) for x in leaves])
+        result = run(*[x if isinstance(x, jax.Array) and x.committed
+                       else jax.device_put(x, device) for x in leaves])
+        if not self.returns_state:
+            return result
+        state_leaves, outputs = result
         return jax.tree.unflatten(jax.tree.structure(args[0]), state_leaves), outputs
