@@ -206,3 +206,20 @@ def test_without_a_folder_or_a_lowerable_function_the_function_runs_as_it_is(tmp
     stand_in = lambda x: {"y": x + 1}  # noqa: E731 (a test's fake prediction: no `lower`)
     assert compiled.with_stored_program(stand_in, "plus one", tmp_path, name="p") is stand_in
     assert not list(tmp_path.iterdir())
+
+
+def test_a_program_lowered_from_uncommitted_arrays_runs_without_another_compile(tmp_path,
+                                                                                caplog):
+    """`lower(arrays).compile()` compiles the program its call then runs: the call commits its
+    arguments to the device, and the lowering places them the same way (it compiled a second
+    program, for uncommitted arguments, before)."""
+    args = (_state(), _batch())  # uncommitted arrays, as jnp makes them
+    assert not jax.tree.leaves(args)[0].committed
+    predict = compiled.with_stored_program(jax.jit(lambda s, b: {"y": b["x"] @ s["params"]["w"]}),
+                                           "product", tmp_path, name="product")
+    predict.lower(*args).compile()
+    caplog.clear()
+    with jax.log_compiles(), caplog.at_level(logging.WARNING):
+        out = predict(*args)
+    assert "jit(call)" not in caplog.text, caplog.text
+    np.testing.assert_allclose(out["y"], args[1]["x"] @ args[0]["params"]["w"], rtol=1e-6)

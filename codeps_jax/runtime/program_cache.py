@@ -66,6 +66,13 @@ def default_folder() -> Path | None:
     return Path(cache) / FOLDER
 
 
+def _committed(x) -> bool:
+    """An array committed to its device(s), or a shape with a placement."""
+    if isinstance(x, jax.Array):
+        return x.committed
+    return isinstance(x, jax.ShapeDtypeStruct) and x.sharding is not None
+
+
 def _default_device() -> jax.sharding.SingleDeviceSharding:
     return jax.sharding.SingleDeviceSharding(jax.devices()[0])
 
@@ -161,9 +168,12 @@ class CachedStep:
         run = self._run_for(args, leaves, treedef)
         if run is None:
             return self.fn.lower(*args)
+        # placed as `__call__` places them (committed to the default device), so that the call
+        # after `lower(...).compile()` runs that program instead of compiling another
         device = _default_device()
-        return run.lower(*[jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device)
-                           if getattr(x, "sharding", None) is None else x for x in leaves])
+        return run.lower(*[x if _committed(x) else jax.ShapeDtypeStruct(x.shape, x.dtype,
+                                                                         sharding=device)
+                           for x in leaves])
 
     def __call__(self, *args):
         leaves, treedef = jax.tree.flatten(args)
@@ -174,8 +184,7 @@ class CachedStep:
         # program's call compiles once per placement (uncommitted, committed), where a jitted
         # function compiles once
         device = _default_device()
-        result = run(*[x if isinstance(x, jax.Array) and x.committed
-                       else jax.device_put(x, device) for x in leaves])
+        result = run(*[x if _committed(x) else jax.device_put(x, device) for x in leaves])
         if not self.returns_state:
             return result
         state_leaves, outputs = result
