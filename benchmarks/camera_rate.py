@@ -14,7 +14,9 @@ reported separately.
       --json benchmarks/results/camera_rate_paper.json                # the paper's sizes
   python benchmarks/camera_rate.py --encoder 18 --target-size 32,64 --source-size 32,64
 
-With --startup it measures the online loop's start instead (benchmarks/startup.py): seconds to
+The prediction is timed twice, alternating in one process: jitted (`prediction_ms`) and from its
+stored program as the online run calls it (`prediction_stored_ms`); `--prediction-only` stops
+there. With --startup it measures the online loop's start instead (benchmarks/startup.py): seconds to
 the first prediction and to the first update and the resident memory of the start and of the
 steady state, cold and warm cache, synchronous and asynchronous.
 """
@@ -26,7 +28,9 @@ import json
 import os
 import platform
 import statistics
+import tempfile
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -40,6 +44,7 @@ from codeps_jax.online.batches import assemble_batch, make_target_buffer, source
 from codeps_jax.online.buffers import SourceBuffer
 from codeps_jax.method.prediction import make_frame_predict
 from codeps_jax.online.schedule import novelty
+from codeps_jax.runtime import compiled
 
 
 def _medians(fn, iters: int) -> tuple[float, float, list[float]]:
@@ -55,6 +60,22 @@ def _medians(fn, iters: int) -> tuple[float, float, list[float]]:
     return first, statistics.median(times), times
 
 
+def _paired_medians(fns: dict, iters: int) -> dict:
+    """{name: (first call s, median s)} of each `fn()`, the calls alternating between them."""
+    first = {}
+    for name, fn in fns.items():
+        t = time.perf_counter()
+        fn()
+        first[name] = time.perf_counter() - t
+    times: dict = {name: [] for name in fns}
+    for _ in range(iters):
+        for name, fn in fns.items():
+            t = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t)
+    return {name: (first[name], statistics.median(times[name])) for name in fns}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--target-size", type=parse_hw, default=(96, 352))
@@ -64,6 +85,8 @@ def main(argv=None):
     ap.add_argument("--buffer", type=int, default=300, help="target buffer size for the signal")
     ap.add_argument("--json", default=None)
     ap.add_argument("--startup", action="store_true", help="measure the start (startup.py)")
+    ap.add_argument("--prediction-only", action="store_true",
+                    help="time the prediction alone (jitted against stored), no update step")
     ap.add_argument("--fps", type=float, default=2.0, help="--startup: the camera's frame rate")
     ap.add_argument("--startup-frames", default="6,300,80",
                     help="--startup: frames of the synchronous starts, the asynchronous cold "
@@ -81,11 +104,26 @@ def main(argv=None):
         return Sample(frames=rng.integers(0, 256, (3, ht, wt, 3), dtype=np.uint8),
                       intrinsics=(0.39 * wt, 0.39 * wt, wt / 2, ht / 2), name=str(i))
 
-    # prediction: what a frame without an update costs
+    # prediction: what a frame without an update costs, traced as jit does it and from the
+    # stored program as the online run calls it, the two alternating in this process; the
+    # weights committed to the device, as a published state's are
     predict = make_frame_predict(net, config.eval)
     online = frame(0)
-    pred_first, pred_s, _ = _medians(lambda: jax.device_get(
-        predict(state.ema_params, state.batch_stats, online.frames)), iters)
+    weights = jax.device_put((state.ema_params, state.batch_stats), jax.devices()[0])
+    with tempfile.TemporaryDirectory() as folder:
+        stored = compiled.with_stored_program(make_frame_predict(net, config.eval), "benchmark",
+                                              Path(folder), name="prediction")
+        paired = _paired_medians({name: (lambda f=f: jax.device_get(f(*weights, online.frames)))
+                                  for name, f in (("jit", predict), ("stored", stored))}, iters)
+    (pred_first, pred_s), (stored_first, stored_s) = paired["jit"], paired["stored"]
+    if args.prediction_only:
+        result = {"encoder": args.encoder, "target_size": [ht, wt], "commit": commit(),
+                  "iters": iters, "prediction_ms": 1000 * pred_s,
+                  "prediction_stored_ms": 1000 * stored_s,
+                  "prediction_stored_over_jit": stored_s / pred_s}
+        print(json.dumps(result, indent=1), flush=True)
+        write_json(args.json, result)
+        return result
     feature_dim = int(jax.device_get(predict(state.ema_params, state.batch_stats,
                                              online.frames))["features"].shape[-1])
 
@@ -123,6 +161,7 @@ def main(argv=None):
         "jax": jax.__version__, "commit": commit(), "iters": iters,
         "prediction_ms": 1000 * pred_s, "prediction_fps": 1.0 / pred_s,
         "prediction_compile_s": pred_first,
+        "prediction_stored_ms": 1000 * stored_s, "prediction_stored_compile_s": stored_first,
         "update_ms": 1000 * upd_s, "update_fps": 1.0 / upd_s, "update_compile_s": upd_first,
         # the adaptive schedule needs the frame's features before it decides, so on an updated
         # frame the prediction is extra work: this plus signal_over_update is its overhead

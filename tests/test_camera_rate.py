@@ -33,7 +33,8 @@ def test_camera_rate_benchmark_writes_its_keys(tmp_path):
          tmp_path, "camera_rate.py")
     r = json.loads(path.read_text())
     assert r["target_size"] == [32, 64] and r["encoder"] == 18 and r["feature_dim"] == 512
-    for key in ("prediction_ms", "prediction_fps", "update_ms", "update_fps", "signal_ms",
+    for key in ("prediction_ms", "prediction_stored_ms", "update_ms", "update_fps", "signal_ms",
+                "prediction_fps",
                 "prediction_over_update", "signal_over_update", "peak_rss_gb"):
         assert isinstance(r[key], float) and math.isfinite(r[key]) and r[key] > 0, key
     assert r["prediction_fps"] == pytest.approx(1000 / r["prediction_ms"])
@@ -73,7 +74,9 @@ def test_first_prediction_parts_cold_then_warm(tmp_path):
               "32,64", "--cache", cache, "--json", path], tmp_path, "first_prediction_parts.py")
     rows = json.loads(path.read_text())
     assert [r["cache"] for r in rows] == ["cold", "warm"]
-    parts = ("imports_s", "load_checkpoint_s", "trace_lower_s", "compile_s", "first_run_s")
+    # the prediction's program as the online run gets it: stored by the cold start, loaded warm
+    assert [r["program"] for r in rows] == ["stored, traced and stored now", "stored, loaded"]
+    parts = ("imports_s", "load_checkpoint_s", "program_lower_s", "compile_s", "first_run_s")
     for r in rows:
         assert r["encoder"] == 18 and r["size"] == [32, 64]
         assert all(math.isfinite(r[k]) and r[k] > 0 for k in (*parts, "init_weights_s",

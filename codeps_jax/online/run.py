@@ -225,8 +225,10 @@ class OnlineRun:
         if updates and compile_ahead:
             self._compile_first_step(variables, hw_s)
         # not copied: nothing donates the caller's variables (the train state gets buffers of
-        # its own, `ensure_state`); a second copy of the weights held ~0.3 GB at ResNet-101
-        self.initial = jax.device_put(variables)
+        # its own, `ensure_state`); a second copy of the weights held ~0.3 GB at ResNet-101.
+        # Committed to the device, as a published state's weights are: the stored prediction
+        # program would place every leaf again on each call (+40 ms at ResNet-101)
+        self.initial = jax.device_put(variables, jax.local_devices()[0])
         self.source_buffer = self.target_buffer = self.schedule = self.state = None
         self._deferred = (variables, source, hw_s)
         self._building = threading.Lock()

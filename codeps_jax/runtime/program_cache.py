@@ -73,6 +73,19 @@ def _committed(x) -> bool:
     return isinstance(x, jax.ShapeDtypeStruct) and x.sharding is not None
 
 
+def _placed(leaves: list) -> list:
+    """`leaves` with those not committed to a device committed to the default one, in one
+    batched transfer (a `device_put` per leaf cost ~4 ms per call of the prediction at ResNet-18,
+    whose weights are 328 leaves)."""
+    loose = [i for i, x in enumerate(leaves) if not _committed(x)]
+    if not loose:
+        return leaves
+    placed = list(leaves)
+    for i, x in zip(loose, jax.device_put([leaves[i] for i in loose], _default_device())):
+        placed[i] = x
+    return placed
+
+
 def _default_device() -> jax.sharding.SingleDeviceSharding:
     return jax.sharding.SingleDeviceSharding(jax.devices()[0])
 
@@ -105,7 +118,7 @@ class CachedStep:
     def _run_for(self, args: tuple, leaves: list, treedef) -> Callable | None:
         """The jitted flat call of the stored program for `args` (flattened: `leaves`,
         `treedef`); None where the step cannot be exported (then `fn` itself runs)."""
-        signature = (treedef, tuple((tuple(x.shape), str(x.dtype)) for x in leaves))
+        signature = (treedef, tuple((tuple(x.shape), x.dtype) for x in leaves))
         if signature not in self._runs:
             state_def = jax.tree.structure(args[0])
             key = program_key(self.description, args)
@@ -183,8 +196,7 @@ class CachedStep:
         # every argument committed to the default device, as `lower` places them: the exported
         # program's call compiles once per placement (uncommitted, committed), where a jitted
         # function compiles once
-        device = _default_device()
-        result = run(*[x if _committed(x) else jax.device_put(x, device) for x in leaves])
+        result = run(*_placed(leaves))
         if not self.returns_state:
             return result
         state_leaves, outputs = result
