@@ -2,7 +2,8 @@
 neither traces nor lowers them.
 
 XLA's persistent compilation cache keeps the compiled executable, keyed by the lowered program;
-to look it up jax must first trace and lower the step, seconds of Python at ResNet-101. This
+to look it up jax must first trace and lower the function, seconds of Python at ResNet-101 (the
+update step's; the prediction's 3.6-4.9 s, benchmarks/first_prediction_parts.py). This
 module keeps the lowered program itself (`jax.export`'s serialized StableHLO) beside
 that cache, keyed by everything the trace reads: the package's source code, jax's and jaxlib's
 versions, the backend and the jax settings that change a trace, the convolution lowering in use,
