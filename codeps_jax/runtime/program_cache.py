@@ -76,8 +76,8 @@ def _committed(x) -> bool:
 
 def _placed(leaves: list) -> list:
     """`leaves` with those not committed to a device committed to the default one, in one
-    batched transfer (a `device_put` per leaf cost ~4 ms per call of the prediction at ResNet-18,
-    whose weights are 328 leaves)."""
+    batched transfer (a `device_put` per leaf cost +30 ms per call of the prediction at
+    ResNet-18, whose weights are 328 leaves: 71.6 against 41.9 ms)."""
     loose = [i for i, x in enumerate(leaves) if not _committed(x)]
     if not loose:
         return leaves
