@@ -224,6 +224,7 @@ class UpdateWorker:
             except Exception as e:  # handed to the main thread, which raises it
                 with self._cond:
                     self._error, self._busy, self._stopping = e, False, True
+                    self._cond.notify_all()
                 return
             with self._cond:
                 self._state, self._shown = state, shown
